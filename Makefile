@@ -1,21 +1,27 @@
 # busmap: one target per stage, files as targets; plus demo, test, bench.
-# `make demo` and `make test` set up the virtual environment themselves (idempotent).
+# `make demo` and `make test` set up the virtual environment themselves (idempotent);
+# `make test` also installs the system tools the tests need (tests/setup_tools.py).
 
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 BUSMAP := $(VENV)/bin/busmap
 STAMP  := $(VENV)/.installed
+# qemu, busybox-static, can-utils, iproute2, node/npm + tests/mcap_js, the VM's kernel
+TOOLS  := .cache/tools.stamp
+TOOLS_INPUTS := tests/setup_tools.py tests/vm/vm.py \
+	$(wildcard tests/mcap_js/package.json tests/mcap_js/package-lock.json)
 OUT    := out
 
 SAMPLE := recordings/sample/recording.mcap
 DEMO   := $(OUT)/demo
 
-.PHONY: all demo test bench venv sample clean help
+.PHONY: all demo test bench venv tools sample clean help
 
 help:
 	@echo "make demo   - run the pipeline on the sample recording"
-	@echo "make test   - run all tests"
+	@echo "make test   - run all tests (installs qemu, can-utils, node, ... when missing)"
+	@echo "make tools  - only check/install the system tools the tests need"
 	@echo "make bench  - run the benchmarks (results in bench/results/)"
 	@echo "make sample - regenerate the sample recording (busmap synth)"
 	@echo "make vm-run CMD='...' - run a command in the test VM (kernel with vcan0, vcan1)"
@@ -23,34 +29,97 @@ help:
 venv: $(STAMP)
 
 $(STAMP): pyproject.toml constraints.txt
-	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	test -x $(PY) || $(PYTHON) -m venv $(VENV) || { rm -rf $(VENV); \
+	  echo "cannot create $(VENV) with $(PYTHON) -m venv: install python3-venv (Debian)"; exit 1; }
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -c constraints.txt -e '.[test]'
 	touch $@
 
+# Only what is missing is installed (apt-get, through sudo when not root); rerun when the
+# script, the VM tool or tests/mcap_js's package files change, or with `make tools`.
+$(TOOLS): $(TOOLS_INPUTS)
+	$(PYTHON) tests/setup_tools.py
+	@mkdir -p $(@D) && touch $@
+
+tools:
+	$(PYTHON) tests/setup_tools.py
+	@mkdir -p $(dir $(TOOLS)) && touch $(TOOLS)
+
 # --- stages ------------------------------------------------------------------------------
-$(DEMO)/decoded/summary.json: $(SAMPLE) dbc/j1939.dbc pipeline.toml | $(STAMP)
-	$(BUSMAP) decode $(SAMPLE) -o $(DEMO)/decoded
+# make maps RECORDING=path.mcap [OUT=dir]: the identification stages (docs/identification.md)
+# into the run folder $(OUT), each a file target. A stage depends on its inputs and on the
+# stamp of the pipeline.toml sections it reads ($(OUT)/.settings/<stage>.json, rewritten
+# only when they change), so changing one setting reruns only what depends on it.
+RECORDING ?= $(SAMPLE)
+SET := $(OUT)/.settings
 
-decode: $(DEMO)/decoded/summary.json
+.PHONY: maps decode FORCE
+FORCE:
 
-# the recording's own trace (speed, grade, mass), driven by the bus model
+$(SET)/%.json: FORCE | $(STAMP)
+	@$(PY) -m identification.run stamp $* $@
+
+$(OUT)/decoded/summary.json: $(RECORDING) dbc/j1939.dbc $(SET)/decode.json | $(STAMP)
+	$(BUSMAP) decode $(RECORDING) -o $(OUT)/decoded --quiet
+
+$(OUT)/aligned.parquet: $(OUT)/decoded/summary.json $(SET)/align.json
+	$(BUSMAP) align $(OUT)/decoded -o $@ --quiet
+
+$(OUT)/points/points.json: $(OUT)/aligned.parquet $(SET)/points.json
+	$(BUSMAP) points $(OUT)/aligned.parquet -o $(OUT)/points --quiet
+
+$(OUT)/outliers/outliers.json: $(OUT)/points/points.json $(SET)/outliers.json
+	$(BUSMAP) outliers $(OUT)/points -o $(OUT)/outliers
+
+$(OUT)/torque/torque.json: $(OUT)/aligned.parquet $(SET)/torque.json
+	$(BUSMAP) torque $(OUT)/aligned.parquet -o $(OUT)/torque
+
+$(OUT)/fuelmap/fuelmap.json: $(OUT)/outliers/outliers.json $(OUT)/torque/torque.json $(SET)/fuelmap.json
+	$(BUSMAP) fuelmap $(OUT)/outliers --torque $(OUT)/torque -o $(OUT)/fuelmap
+
+$(OUT)/driveline/driveline.json: $(OUT)/aligned.parquet $(SET)/driveline.json
+	$(BUSMAP) driveline $(OUT)/aligned.parquet -o $(OUT)/driveline
+
+$(OUT)/converter/converter.json: $(OUT)/aligned.parquet $(OUT)/driveline/driveline.json $(SET)/converter.json
+	$(BUSMAP) converter $(OUT)/aligned.parquet --driveline $(OUT)/driveline -o $(OUT)/converter
+
+$(OUT)/maps/maps.json: $(OUT)/fuelmap/fuelmap.json $(OUT)/torque/torque.json \
+		$(OUT)/converter/converter.json $(OUT)/driveline/driveline.json $(OUT)/aligned.parquet \
+		$(SET)/maps.json
+	$(BUSMAP) maps $(OUT)
+
+$(OUT)/report.html: $(OUT)/maps/maps.json $(OUT)/points/points.json $(OUT)/outliers/outliers.json \
+		$(SET)/report.json
+	$(BUSMAP) report $(OUT)
+
+decode: $(OUT)/decoded/summary.json
+
+maps: $(OUT)/report.html
+	@echo "maps:     $(OUT)/maps/ (engine.vmap, engine.vfld, converter.vtcc, CSV grids, maps.json, lookup.mat)"
+	@echo "bus file: $(OUT)/bus.toml"
+	@echo "report:   $(OUT)/report.html (figures: $(OUT)/run.json)"
+
+# the recording's own trace (speed, grade, mass), driven by the identified bus (OUT/bus.toml)
 $(DEMO)/trace.csv: $(DEMO)/decoded/summary.json | $(STAMP)
 	$(BUSMAP) cycle --from-recording $(DEMO)/decoded -o $@
 
-$(DEMO)/simulated.parquet: $(DEMO)/trace.csv pipeline.toml | $(STAMP)
-	$(BUSMAP) simulate --cycle $(DEMO)/trace.csv -o $@
+$(DEMO)/simulated.parquet: $(DEMO)/trace.csv $(wildcard $(DEMO)/bus.toml) pipeline.toml | $(STAMP)
+	$(BUSMAP) simulate $(if $(wildcard $(DEMO)/bus.toml),--bus $(DEMO)/bus.toml) --cycle $(DEMO)/trace.csv -o $@
 
 # --- demo, tests, benchmarks ------------------------------------------------------------
-demo: $(STAMP) $(DEMO)/decoded/summary.json $(DEMO)/simulated.parquet
+demo: $(STAMP)
+	@$(MAKE) --no-print-directory maps RECORDING=$(SAMPLE) OUT=$(DEMO)
+	@$(MAKE) --no-print-directory $(DEMO)/simulated.parquet
 	@$(PY) -c "import json,sys; from identification.decode import format_summary; print(format_summary(json.load(open(sys.argv[1]))))" $(DEMO)/decoded/summary.json
 	@echo
 	@echo "decoded signal tables (parquet): $(DEMO)/decoded/"
-	@echo "decode summary:                  $(DEMO)/decoded/summary.json"
+	@echo "maps (VECTO, CSV, JSON, .mat):   $(DEMO)/maps/"
+	@echo "identified bus:                  $(DEMO)/bus.toml"
+	@echo "report:                          $(DEMO)/report.html (figures: $(DEMO)/run.json)"
 	@echo "recorded trace (speed, grade, mass): $(DEMO)/trace.csv"
-	@echo "bus model on that trace:         $(DEMO)/simulated.parquet, $(DEMO)/simulated.summary.json"
+	@echo "identified bus on that trace:    $(DEMO)/simulated.parquet, $(DEMO)/simulated.summary.json"
 
-test: $(STAMP)
+test: $(STAMP) $(TOOLS)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
@@ -65,11 +134,11 @@ sample: $(STAMP)
 # (CMD goes through the environment, so any quoting inside it survives.)
 .PHONY: vm-run vm-build
 
-vm-build:
+vm-build: $(TOOLS)
 	$(PYTHON) tests/vm/vm.py build
 
 vm-run: export VM_CMD := $(CMD)
-vm-run: $(STAMP)
+vm-run: $(STAMP) $(TOOLS)
 	@test -n "$$VM_CMD" || { echo "usage: make vm-run CMD='ip -d link show vcan0'"; exit 2; }
 	@$(PYTHON) tests/vm/vm.py run -- "$$VM_CMD"
 

@@ -5,6 +5,9 @@
   metadata, and prints what was read and what was rejected (file:line and why).
 * ``busmap export REC.mcap -o OUT.log|.asc|.blf|.csv|.mf4`` writes a recording (or a time
   window / some buses of it) for other tools; ``OUT.log`` is ``candump -L`` for canplayer.
+  ``--decoded -o OUT.mcap`` writes the decoded signals instead, as MCAP that Foxglove opens
+  (one JSON channel per J1939 message, GPS as foxglove.LocationFix): the writer lives in
+  identification and is found through the ``busmap.exporters`` entry points.
 * ``busmap info REC.mcap`` prints a recording's frames per bus, time span and metadata.
 """
 from __future__ import annotations
@@ -223,6 +226,9 @@ def export_command(subparsers) -> None:
                    help="second to stop at (exclusive), relative to the first frame")
     p.add_argument("--bus", action="append", default=None, metavar="NAME",
                    help="export only this bus (repeatable)")
+    p.add_argument("--decoded", action="store_true",
+                   help="write the decoded J1939 signals as MCAP for Foxglove (OUT.mcap: one "
+                        "JSON channel per message, GPS as foxglove.LocationFix) instead of frames")
     p.set_defaults(func=run_export)
 
 
@@ -264,7 +270,10 @@ def run_export(args: argparse.Namespace) -> int:
     if src.resolve() == out.resolve():
         raise BusmapError(f"{out}: the output is also the input")
     src_fmt = "mcap" if src.is_dir() else detect_format(src)
-    out_fmt = args.format or detect_format(out, for_writing=True)
+    if args.decoded:
+        exporter = _decoded_exporter(out, args.format)
+    else:
+        out_fmt = args.format or detect_format(out, for_writing=True)
     if args.start is not None and args.end is not None and args.end <= args.start:
         raise BusmapError(f"--end {args.end} s is not after --start {args.start} s")
     lo_ns = hi_ns = None
@@ -285,11 +294,44 @@ def run_export(args: argparse.Namespace) -> int:
             stats.add(batch)
             yield batch
 
+    if args.decoded:
+        return _run_decoded_export(exporter, counted(), out, src, stats, report, args.config)
     n = write_frames(out, counted(), out_fmt)
     print(f"busmap export: {n:,} frames -> {out} ({out_fmt}); {_span_text(stats.lo, stats.hi)}")
     for note in report.notes:
         print(f"  note: {note}")
     if n == 0:
+        print("busmap export: warning: no frames in the selection", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _decoded_exporter(out: Path, fmt: str | None):
+    """The ``decoded`` exporter of the ``busmap.exporters`` entry points (identification)."""
+    from importlib.metadata import entry_points
+
+    if fmt not in (None, "mcap") or out.suffix.lower() != ".mcap":
+        raise BusmapError(f"{out}: --decoded writes MCAP; name the output .mcap")
+    found = [ep for ep in entry_points(group="busmap.exporters") if ep.name == "decoded"]
+    if not found:
+        raise BusmapError("--decoded needs busmap's identification package (no 'decoded' "
+                          "exporter is installed)")
+    try:
+        return found[0].load()
+    except (ImportError, AttributeError) as err:
+        raise BusmapError(f"--decoded: the decoded exporter cannot be loaded: {err}") from None
+
+
+def _run_decoded_export(exporter, batches, out: Path, src: Path, stats: _Stats,
+                        report: ImportReport, config) -> int:
+    from acquisition.settings import Settings
+
+    result = exporter(batches, out, settings=Settings.load(config), source=str(src))
+    print(f"busmap export --decoded: {stats.frames:,} frames, {_span_text(stats.lo, stats.hi)}")
+    print(result["text"])
+    for note in report.notes:
+        print(f"  note: {note}")
+    if stats.frames == 0:
         print("busmap export: warning: no frames in the selection", file=sys.stderr)
         return 1
     return 0

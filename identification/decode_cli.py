@@ -17,6 +17,9 @@ def decode_command(sub) -> None:
     p.add_argument("-o", "--output", type=Path, required=True, help="folder for the tables")
     p.add_argument("--dbc", type=Path, default=None, help="DBC to decode with (default: "
                                                            "[decode] dbc in pipeline.toml)")
+    p.add_argument("--mcap", type=Path, default=None, metavar="FILE.mcap",
+                   help="also write the decoded signals as MCAP for Foxglove (one JSON channel "
+                        "per message, GPS as foxglove.LocationFix; pipeline.toml [foxglove])")
     p.add_argument("--quiet", action="store_true", help="print no summary table")
     p.set_defaults(func=run)
 
@@ -29,6 +32,10 @@ def run(args) -> int:
 
     settings = Settings.load(args.config)
     cfg = settings.section("decode")
+    if args.mcap is not None:
+        from identification.foxglove import settings_for
+
+        settings_for(settings)  # a missing [foxglove] key fails before the decoding
     dbc = args.dbc or settings.resolve(cfg["dbc"])
     progress = _Progress(sys.stderr) if sys.stderr.isatty() else None
     report = ImportReport(str(args.recording), "")
@@ -46,6 +53,12 @@ def run(args) -> int:
         print(format_summary(summary))
         _print_input_problems(report)
         print(f"\ntables and summary.json in {args.output}")
+    if args.mcap is not None:
+        from identification.foxglove import export_decoded, format_export
+
+        result = export_decoded(args.output, args.mcap, settings)
+        if not args.quiet:
+            print(format_export(result))
     return 0
 
 

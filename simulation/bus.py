@@ -9,9 +9,24 @@ dataclass of the module that uses it (:mod:`simulation.roadload`, :mod:`simulati
 :mod:`simulation.auxiliaries`); a key the dataclass does not know is an
 :class:`~acquisition.errors.InputError` naming the file and the key.
 
+Besides those a bus file may hold:
+
+* ``[[effects]]`` — loads on the engine given as data (:mod:`simulation.effects`): a name
+  (a label), a physical form, its parameters, uncertainty, source and whether the engine
+  controller knows of it (SPN 514);
+* ``[provenance]`` — where each value came from (strings; kept for reports, not used by the
+  model);
+* ``[synth]`` — what the synthetic bus sends differently from pipeline.toml ``[synth]``
+  (source addresses, message periods, axle load shares, EC1 reference torque; see
+  :data:`simulation.synth.BUS_SYNTH_KEYS`);
+* ``[truth_engine]`` — the parameters of the truth engine its maps were made from
+  (:class:`simulation.truth_engine.TruthEngineParameters`).
+
 ``simulation/buses/city12.toml`` is busmap's 12 m diesel city bus: the truth engine of
 :mod:`simulation.truth_engine` and :func:`simulation.converter.typical_city_bus_converter`,
-written as VECTO files into ``simulation/buses/city12/`` by :func:`write_city12_maps`.
+written as VECTO files into ``simulation/buses/city12/`` by :func:`write_city12_maps`;
+``simulation/buses/artic18.toml`` an 18 m articulated bus, different in every figure
+(:func:`write_artic18_maps`).
 """
 from __future__ import annotations
 
@@ -26,6 +41,7 @@ from simulation import ambient
 from simulation.auxiliaries import (AirConParameters, AirSystemParameters, CoolantParameters,
                                     FanParameters, SteeringPumpParameters)
 from simulation.converter import TorqueConverter
+from simulation.effects import Effect, effects_from_toml
 from simulation.engine import DIESEL_DENSITY_KG_PER_M3, Engine
 from simulation.gearbox import GearboxParameters, ShiftSchedule
 from simulation.maps import FuelMap, FullLoadCurve, ConverterCurve, read_map
@@ -35,6 +51,8 @@ from simulation.tyres import etrto_dynamic_radius_m, tyre_diameter_m
 BUSES_DIR = Path(__file__).resolve().parent / "buses"
 #: The bus shipped with busmap.
 CITY12_TOML = BUSES_DIR / "city12.toml"
+#: The second truth bus: an 18 m articulated city bus.
+ARTIC18_TOML = BUSES_DIR / "artic18.toml"
 
 #: Auxiliaries the model knows, by effect name.
 AUXILIARIES = ("alternator", "fan", "aircon", "air_compressor", "steering")
@@ -115,6 +133,11 @@ class BusParameters:
         full brake, N; neutral_at_stop : the gearbox selects neutral while the bus stands
         with the pedal released (a fuel-saving feature of city-bus automatics);
     lhv_j_per_g, fuel_density_kg_per_m3 : fuel lower heating value and density;
+    effects : loads given as data (:class:`simulation.effects.Effect`), on by default;
+    provenance : where each value came from (``[provenance]``, for reports);
+    synth : the synthetic bus's overrides of pipeline.toml ``[synth]`` (``[synth]``);
+    truth_engine : the :class:`~simulation.truth_engine.TruthEngineParameters` its maps
+        were made from (``[truth_engine]``), or None;
     source : the TOML file it came from, and the map files (for reports).
     """
 
@@ -132,6 +155,10 @@ class BusParameters:
     neutral_at_stop: bool = True
     lhv_j_per_g: float = DIESEL_LHV_J_PER_G
     fuel_density_kg_per_m3: float = DIESEL_DENSITY_KG_PER_M3
+    effects: tuple[Effect, ...] = ()
+    provenance: dict[str, str] = field(default_factory=dict, compare=False)
+    synth: dict[str, Any] = field(default_factory=dict, compare=False)
+    truth_engine: Any = None
     source: dict[str, str] = field(default_factory=dict, compare=False)
 
     def replace(self, **changes) -> "BusParameters":
@@ -142,6 +169,26 @@ class BusParameters:
         """The same bus with another full-pedal upshift speed (the shift-speed study)."""
         return self.replace(shift=dataclasses.replace(self.shift,
                                                       upshift_speed_rpm=float(upshift_speed_rpm)))
+
+    @property
+    def effect_names(self) -> frozenset[str]:
+        """Names of the bus's data effects (``[[effects]]``)."""
+        return frozenset(e.name for e in self.effects)
+
+    def with_known(self, known: str | set[str] | frozenset[str]) -> "BusParameters":
+        """The same bus with other auxiliaries known to the engine controller (SPN 514):
+        ``"all"`` (every auxiliary and data effect: the controller hides nothing),
+        ``"none"``, or a set of auxiliary and effect names."""
+        every = frozenset(AUXILIARIES) | self.effect_names
+        names = every if known == "all" else frozenset() if known == "none" else frozenset(known)
+        bad = sorted(names - every)
+        if bad:
+            raise InputError(f"unknown auxiliary or effect(s) {', '.join(bad)}; known: "
+                             f"{', '.join(sorted(every))}")
+        aux = dataclasses.replace(self.auxiliaries, known=names & frozenset(AUXILIARIES))
+        effects = tuple(dataclasses.replace(e, known_to_engine=e.name in names)
+                        for e in self.effects)
+        return self.replace(auxiliaries=aux, effects=effects)
 
     def with_mass(self, mass_kg: float) -> "BusParameters":
         """The same bus at another mass, kg."""
@@ -225,6 +272,31 @@ def _auxiliaries(table: dict, path: Path) -> AuxiliaryParameters:
     return _build(AuxiliaryParameters, values, path, "auxiliaries")
 
 
+#: The tables (and keys) a bus file may have at its top level.
+TOP_LEVEL_KEYS = ("name", "vehicle", "tyre", "engine", "converter", "gearbox", "shift",
+                  "brakes", "fuel", "ambient", "auxiliaries", "effects", "provenance", "synth",
+                  "truth_engine")
+
+
+def _provenance(data: dict, path: Path) -> dict[str, str]:
+    table = _table(data, "provenance", path)
+    bad = sorted(k for k, v in table.items() if not isinstance(v, str))
+    if bad:
+        raise InputError(f"[provenance] values must be strings: {', '.join(bad)}", path=path)
+    return dict(table)
+
+
+def _truth_engine(data: dict, path: Path):
+    if "truth_engine" not in data:
+        return None
+    from simulation.truth_engine import from_table
+
+    try:
+        return from_table(_table(data, "truth_engine", path))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"[truth_engine] {exc.args[0] if exc.args else exc}", path=path) from None
+
+
 def load_bus(path: str | Path) -> BusParameters:
     """Read a bus TOML file (see ``simulation/buses/city12.toml`` for every key)."""
     path = Path(path)
@@ -234,6 +306,10 @@ def load_bus(path: str | Path) -> BusParameters:
         raise InputError(f"cannot read the bus file: {exc.strerror or exc}", path=path) from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"not valid TOML: {exc}", path=path) from None
+    unknown = sorted(set(data) - set(TOP_LEVEL_KEYS))
+    if unknown:
+        raise InputError(f"unknown key(s) {', '.join(unknown)}; known: "
+                         f"{', '.join(TOP_LEVEL_KEYS)}", path=path)
     folder = path.parent
     eng = dict(_table(data, "engine", path))
     fuel_file = _map_file(folder, eng, "fuel_map", path, "engine")
@@ -256,6 +332,8 @@ def load_bus(path: str | Path) -> BusParameters:
     neutral_at_stop = bool(gear.pop("neutral_at_stop", True))
     fuel = _table(data, "fuel", path)
     brakes = _table(data, "brakes", path)
+    from simulation.synth import bus_synth_overrides
+
     return BusParameters(
         name=str(data.get("name", path.stem)),
         road=_build(RoadLoadParameters, _table(data, "vehicle", path), path, "vehicle"),
@@ -271,6 +349,10 @@ def load_bus(path: str | Path) -> BusParameters:
         neutral_at_stop=neutral_at_stop,
         lhv_j_per_g=float(fuel.get("lhv_j_per_g", DIESEL_LHV_J_PER_G)),
         fuel_density_kg_per_m3=float(fuel.get("density_kg_per_m3", DIESEL_DENSITY_KG_PER_M3)),
+        effects=effects_from_toml(data.get("effects", []), path, reserved=tuple(sorted(EFFECTS))),
+        provenance=_provenance(data, path),
+        synth=bus_synth_overrides(_table(data, "synth", path), path),
+        truth_engine=_truth_engine(data, path),
         source={"bus": str(path), "fuel_map": str(fuel_file), "full_load": str(full_file),
                 "converter": str(conv_file)},
     )
@@ -281,30 +363,52 @@ def default_bus() -> BusParameters:
     return load_bus(CITY12_TOML)
 
 
-def write_city12_maps(folder: str | Path = BUSES_DIR / "city12") -> dict[str, Path]:
-    """Write the city bus's truth maps as VECTO files: engine.vmap, engine.vfld, converter.vtcc.
-
-    The engine is :mod:`simulation.truth_engine`'s, the converter
-    :func:`simulation.converter.typical_city_bus_converter`'s (both busmap's assumptions).
-    """
+def write_truth_maps(folder: str | Path, engine_params, converter_curve, note: str
+                     ) -> dict[str, Path]:
+    """Write a truth engine's maps and a converter curve as VECTO files into ``folder``:
+    engine.vmap, engine.vfld, converter.vtcc (``note`` formats each file's comment)."""
     from simulation import truth_engine
-    from simulation.converter import typical_city_bus_converter
     from simulation.maps import write_vfld, write_vmap, write_vtcc
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    note = "busmap city12: {} (typical assumptions, not a manufacturer's data)"
     files = {"fuel_map": folder / "engine.vmap", "full_load": folder / "engine.vfld",
              "converter": folder / "converter.vtcc"}
-    write_vmap(truth_engine.fuel_map(), files["fuel_map"],
-               note.format("7.7 l 240 kW diesel, simulation/truth_engine.py"))
-    write_vfld(truth_engine.full_load_curve(), files["full_load"],
+    p = engine_params
+    write_vmap(truth_engine.fuel_map(params=p), files["fuel_map"],
+               note.format(f"{p.displacement_m3 * 1e3:.1f} l {p.rated_power_w / 1e3:.0f} kW diesel, "
+                           "simulation/truth_engine.py"))
+    write_vfld(truth_engine.full_load_curve(params=p), files["full_load"],
                note.format("full load and motoring, simulation/truth_engine.py"))
-    write_vtcc(typical_city_bus_converter(), files["converter"],
+    write_vtcc(converter_curve, files["converter"],
                note.format("torque converter, simulation/converter.py"))
     return files
 
 
+def write_city12_maps(folder: str | Path = BUSES_DIR / "city12") -> dict[str, Path]:
+    """Write the city bus's truth maps as VECTO files: engine.vmap, engine.vfld, converter.vtcc.
+
+    The engine is :data:`simulation.truth_engine.CITY12`, the converter
+    :func:`simulation.converter.typical_city_bus_converter`'s (both busmap's assumptions).
+    """
+    from simulation.converter import typical_city_bus_converter
+    from simulation.truth_engine import CITY12
+
+    return write_truth_maps(folder, CITY12, typical_city_bus_converter(),
+                            "busmap city12: {} (typical assumptions, not a manufacturer's data)")
+
+
+def write_artic18_maps(folder: str | Path = BUSES_DIR / "artic18") -> dict[str, Path]:
+    """Write the articulated bus's truth maps: :data:`simulation.truth_engine.ARTIC18` and
+    :func:`simulation.converter.typical_artic_bus_converter` (busmap's assumptions)."""
+    from simulation.converter import typical_artic_bus_converter
+    from simulation.truth_engine import ARTIC18
+
+    return write_truth_maps(folder, ARTIC18, typical_artic_bus_converter(),
+                            "busmap artic18: {} (typical assumptions, not a manufacturer's data)")
+
+
 if __name__ == "__main__":
-    for kind, file in write_city12_maps().items():
-        print(f"{kind}: {file}")
+    for writer in (write_city12_maps, write_artic18_maps):
+        for kind, file in writer().items():
+            print(f"{kind}: {file}")

@@ -87,7 +87,9 @@ def cycle_command(sub) -> None:
     p.add_argument("cycle", nargs="?", help="sort1, sort2, sort3 or a trace CSV")
     p.add_argument("--from-recording", type=Path, metavar="DECODED_DIR",
                    help="folder of `busmap decode` tables: speed from CCVS (or VDS), mass "
-                        "from VW axle weights, grade from VDS pitch")
+                        "from VW axle weights, grade from VDS pitch, and the channels "
+                        "parasitic_power_w (EEC3 SPN 2978 x EC1 SPN 544 x EEC1 speed) and "
+                        "ambient_temp_degc (AMB)")
     p.add_argument("-o", "--output", type=Path, help="write the cycle as CSV")
     p.add_argument("--json", action="store_true", help="print the statistics as JSON")
     p.set_defaults(func=run_cycle)
@@ -103,7 +105,8 @@ def run_cycle(args) -> int:
     if args.from_recording is not None:
         cycle, mass, report = trace_from_recording(
             args.from_recording, cfg["recording"]["dt_s"],
-            cfg["recording"]["max_abs_acceleration_m_per_s2"])
+            cfg["recording"]["max_abs_acceleration_m_per_s2"],
+            speed_smoothing_s=cfg["recording"]["speed_smoothing_s"])
         for line in report:
             print(line, file=sys.stderr)
     else:
@@ -115,8 +118,6 @@ def run_cycle(args) -> int:
         stats["rejected_rows"] = len(cycle.rejected_rows)
     if args.output:
         write_cycle_csv(cycle, args.output)
-        if args.from_recording is not None:
-            _append_mass_column(args.output, cycle, mass)
         print(f"{cycle.name}: {len(cycle)} samples -> {args.output}", file=sys.stderr)
     if args.json:
         print(json.dumps(stats, indent=2))
@@ -141,24 +142,21 @@ def _format_stats(stats: dict) -> str:
     return "\n".join(lines)
 
 
-def _append_mass_column(path: Path, cycle, mass_kg: float | None) -> None:
-    """Rewrite the trace CSV with a mass_kg column (constant: the recording's median)."""
-    from simulation.cycles import KMH_PER_MS
-
-    if mass_kg is None:
-        return
-    data = np.column_stack((cycle.time_s, cycle.speed_m_per_s * KMH_PER_MS, cycle.grade * 100,
-                            np.full(len(cycle), mass_kg)))
-    np.savetxt(path, data, delimiter=",", header="time_s,speed_km_per_h,grade_pct,mass_kg",
-               comments="", fmt="%.10g")
-
-
-def trace_from_recording(folder: Path, dt_s: float, max_abs_acceleration_m_per_s2: float = 4.0):
+def trace_from_recording(folder: Path, dt_s: float, max_abs_acceleration_m_per_s2: float = 4.0,
+                         *, speed_smoothing_s: float | None = None):
     """A :class:`~simulation.cycles.Cycle` from decoded tables: speed (CCVS
     ``wheel_based_speed_km_per_h``, else VDS ``navigation_speed_km_per_h``), grade from VDS
     pitch (0 without it), and the
     bus mass (median over time of the summed VW ``axle_weight_kg``, or None).
 
+    ``speed_smoothing_s``: the speed is averaged over a centred window this long (sensor
+    noise and the 1/256 km/h quantisation of SPN 84, differentiated at 10 Hz, are an
+    acceleration noise a driver model would follow, pedal and brake pumping), and a sample
+    below :data:`~simulation.cycles.STOP_SPEED_M_PER_S` is a stop at 0 m/s (a bus standing
+    still, as its wheel-speed sensors read it).
+
+    The cycle carries the measured channels the recording has (:func:`recording_channels`):
+    ``parasitic_power_w``, ``ambient_temp_degc`` and ``mass_kg`` (constant, the median).
     Returns (cycle, mass_kg, report lines); null (not-available) samples are dropped and
     counted in the report.
     """
@@ -192,9 +190,106 @@ def trace_from_recording(folder: Path, dt_s: float, max_abs_acceleration_m_per_s
     report.append(f"{path.name}: {int((~keep).sum())} speed samples rejected as implausible "
                   f"(more than {max_abs_acceleration_m_per_s2:g} m/s² from their neighbours' median)")
     t, speed = t[keep], speed[keep]
+    mass = _recording_mass_kg(folder, report)
+    channels = recording_channels(folder, t, report)
+    if mass is not None:
+        channels["mass_kg"] = np.full(t.shape, mass)
     cycle = Cycle(t - t[0], speed, _recording_grade(folder, t, report), speed < STOP_SPEED_M_PER_S,
-                  f"{folder.name} ({table})").resample(dt_s)
-    return cycle, _recording_mass_kg(folder, report), report
+                  f"{folder.name} ({table})", channels=channels).resample(dt_s)
+    if speed_smoothing_s:
+        cycle = smooth_speed(cycle, speed_smoothing_s)
+        report.append(f"speed averaged over {speed_smoothing_s:g} s; below "
+                      f"{STOP_SPEED_M_PER_S:g} m/s a stop at 0 m/s")
+    return cycle, mass, report
+
+
+def smooth_speed(cycle, window_s: float):
+    """The cycle with its speed averaged over a centred window of ``window_s`` (an odd
+    number of samples, ends held), and 0 m/s with the stop flag below
+    :data:`~simulation.cycles.STOP_SPEED_M_PER_S`. Units: s, m/s."""
+    from dataclasses import replace
+
+    from simulation.cycles import STOP_SPEED_M_PER_S
+
+    dt = float(np.median(np.diff(cycle.time_s)))
+    half = max(0, int(round(window_s / dt)) // 2)
+    v = cycle.speed_m_per_s
+    if half:
+        pad = np.pad(v, half, mode="edge")
+        v = np.convolve(pad, np.full(2 * half + 1, 1.0 / (2 * half + 1)), mode="valid")
+    stop = v < STOP_SPEED_M_PER_S
+    return replace(cycle, speed_m_per_s=np.where(stop, 0.0, v), stop=stop)
+
+
+def _main_source(frame, column: str):
+    """Rows of the source address that sends the most valid ``column`` values (a node that
+    sends only "not available" has none), sorted by time."""
+    import polars as pl
+
+    good = frame.filter(pl.col(column).is_not_null() & pl.col(column).is_not_nan())
+    if good.is_empty():
+        return good
+    sa = good.group_by("source_address").len().sort("len", descending=True)["source_address"][0]
+    return good.filter(pl.col("source_address") == sa).sort("timestamp_s")
+
+
+def _read(folder: Path, message: str, columns: list[str]):
+    import polars as pl
+
+    path = folder / f"{message}.parquet"
+    if not path.is_file():
+        return None
+    have = pl.read_parquet_schema(path)
+    missing = [c for c in columns if c not in have]
+    if missing:
+        raise InputError(f"no column(s) {', '.join(missing)}", path=path)
+    return pl.read_parquet(path, columns=["timestamp_s", "source_address", *columns])
+
+
+def parasitic_power_w(parasitic_loss_pct, reference_torque_nm: float, engine_speed_rpm):
+    """The auxiliaries' power the engine controller reports, W: SAE J1939-71 SPN 2978
+    "estimated engine parasitic losses" (% of the reference torque, SPN 544 of EC1) ×
+    reference torque × ω, ω = 2π n / 60 (n: SPN 190, rpm)."""
+    return (np.asarray(parasitic_loss_pct, float) / 100.0 * reference_torque_nm
+            * np.asarray(engine_speed_rpm, float) * 2.0 * np.pi / 60.0)
+
+
+def recording_channels(folder: Path, t: np.ndarray, report: list[str]) -> dict[str, np.ndarray]:
+    """Measured channels of a decoded recording at times ``t`` (the decoded clock, s):
+    ``parasitic_power_w`` (:func:`parasitic_power_w` from EEC3, EC1 and EEC1) and
+    ``ambient_temp_degc`` (AMB SPN 171); each is linear between its valid samples and left
+    out (with a report line saying why) when the recording lacks what it needs."""
+    out: dict[str, np.ndarray] = {}
+    eec3 = _read(folder, "EEC3", ["est_parasitic_loss_pct"])
+    ec1 = _read(folder, "EC1", ["reference_engine_torque_nm"])
+    eec1 = _read(folder, "EEC1", ["engine_speed_rpm"])
+    missing = [m for m, f in (("EEC3", eec3), ("EC1", ec1), ("EEC1", eec1)) if f is None]
+    if missing:
+        report.append(f"{', '.join(missing)}: absent, no parasitic_power_w channel")
+    else:
+        loss = _main_source(eec3, "est_parasitic_loss_pct")
+        ref = _main_source(ec1, "reference_engine_torque_nm")
+        speed = _main_source(eec1, "engine_speed_rpm")
+        if loss.height < 2 or ref.is_empty() or speed.height < 2:
+            report.append("EEC3/EC1/EEC1: too few valid samples, no parasitic_power_w channel")
+        else:
+            ref_nm = float(ref["reference_engine_torque_nm"].median())
+            ts = loss["timestamp_s"].to_numpy()
+            n = np.interp(ts, speed["timestamp_s"].to_numpy(), speed["engine_speed_rpm"].to_numpy())
+            power = parasitic_power_w(loss["est_parasitic_loss_pct"].to_numpy(), ref_nm, n)
+            out["parasitic_power_w"] = np.interp(t, ts, power)
+            report.append(f"EEC3.parquet: {loss.height} of {eec3.height} parasitic-loss samples "
+                          f"used (reference torque {ref_nm:g} N m from EC1)")
+    amb = _read(folder, "AMB", ["ambient_air_temp_degc"])
+    if amb is None:
+        report.append("AMB.parquet: absent, no ambient_temp_degc channel")
+    else:
+        good = _main_source(amb, "ambient_air_temp_degc")
+        report.append(f"AMB.parquet: {good.height} of {amb.height} ambient temperatures used")
+        if good.height >= 2:
+            out["ambient_temp_degc"] = np.interp(t, good["timestamp_s"].to_numpy(),
+                                                 good["ambient_air_temp_degc"].to_numpy())
+    return out
 
 
 def plausible_speed(t: np.ndarray, speed_m_per_s: np.ndarray, max_abs_acceleration_m_per_s2: float,

@@ -226,3 +226,25 @@ def typical_city_bus_converter() -> ConverterCurve:
     mp = np.array([450.0, 450.0, 449.0, 447.0, 443.0, 436.0, 423.0, 400.0, 355.0, 300.0,
                    260.0, 160.0, 0.0, -60.0, -150.0, -300.0, -620.0, -1060.0, -1650.0])
     return ConverterCurve(nu, np.round(mu, 6), mp)
+
+
+def typical_artic_bus_converter() -> ConverterCurve:
+    """A typical converter for an 18 m articulated bus with a ~265 kW, 1700 N m diesel.
+
+    busmap's assumptions, not a supplier's data, shaped like the characteristics of
+    VDI 2153 but unlike :func:`typical_city_bus_converter` in every number:
+
+    * stall torque ratio μ(0) = 2.6, falling with a slight curve (μ = 2.6 − 1.6 (ν/0.84)^1.15)
+      to μ = 1 at the coupling point ν = 0.84; a fluid coupling (μ = 1) above it;
+    * MP1000 ≈ 560 N m near stall, falling to 0 at ν = 1; with 1700 N m of engine torque
+      the stall speed is near 1000·√(1700/560) ≈ 1740 rpm;
+    * overrun (ν > 1): μ = 0.98 and MP1000 negative, growing faster than ν².
+    """
+    nu = np.array([0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.78, 0.84, 0.9, 0.95, 1.0,
+                   1.1, 1.3, 1.6, 2.0, 2.5, 3.0])
+    coupling = 0.84
+    mu = np.where(nu <= coupling, 2.6 - 1.6 * (nu / coupling) ** 1.15, 1.0)
+    mu[nu > 1.0] = 0.98
+    mp = np.array([560.0, 558.0, 555.0, 549.0, 540.0, 526.0, 505.0, 470.0, 425.0, 370.0,
+                   290.0, 170.0, 0.0, -80.0, -260.0, -560.0, -980.0, -1500.0, -2200.0])
+    return ConverterCurve(nu, np.round(mu, 6), mp)

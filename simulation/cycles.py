@@ -71,6 +71,9 @@ class Cycle:
     stop : True where the vehicle is at a stop (standing still, a dwell of the cycle).
     name : what the cycle is called (``"SORT 1"``, a file name).
     rejected_rows : (line, reason) of the rows of a CSV that were left out.
+    channels : measured channels along the trace, by name with the unit in it
+        (``parasitic_power_w``, ``ambient_temp_degc``, ``mass_kg``), one value per sample
+        (NaN: not available); effects of the ``cycle_channel`` form read them.
     """
 
     time_s: np.ndarray
@@ -79,6 +82,7 @@ class Cycle:
     stop: np.ndarray
     name: str = ""
     rejected_rows: tuple[tuple[int, str], ...] = field(default=())
+    channels: dict[str, np.ndarray] = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
         t = np.asarray(self.time_s, dtype=float)
@@ -93,6 +97,11 @@ class Cycle:
         object.__setattr__(self, "speed_m_per_s", np.asarray(self.speed_m_per_s, dtype=float))
         object.__setattr__(self, "grade", np.asarray(self.grade, dtype=float))
         object.__setattr__(self, "stop", np.asarray(self.stop, dtype=bool))
+        channels = {str(k): np.asarray(v, dtype=float) for k, v in dict(self.channels).items()}
+        for label, values in channels.items():
+            if values.shape != (n,):
+                raise ValueError(f"channel {label} has shape {values.shape}, time_s has ({n},)")
+        object.__setattr__(self, "channels", channels)
 
     def __len__(self) -> int:
         return self.time_s.shape[0]
@@ -192,7 +201,8 @@ class Cycle:
         speed = np.interp(t, self.time_s, self.speed_m_per_s)
         grade = np.interp(t, self.time_s, self.grade)
         stop = np.interp(t, self.time_s, self.stop.astype(float)) > 1.0 - 1e-9
-        return Cycle(t, speed, grade, stop, self.name, self.rejected_rows)
+        channels = {k: np.interp(t, self.time_s, v) for k, v in self.channels.items()}
+        return Cycle(t, speed, grade, stop, self.name, self.rejected_rows, channels)
 
     def repeat(self, times: int) -> "Cycle":
         """The cycle driven ``times`` times back to back (the SORT protocol repeats cycles)."""
@@ -204,7 +214,8 @@ class Cycle:
         def tile(a):
             return np.concatenate([a[(1 if i else 0):] for i in range(times)])
         return Cycle(tt, tile(self.speed_m_per_s), tile(self.grade), tile(self.stop),
-                     f"{self.name} ×{times}" if self.name else "")
+                     f"{self.name} ×{times}" if self.name else "",
+                     channels={k: tile(v) for k, v in self.channels.items()})
 
 
 # ---- SORT ---------------------------------------------------------------------------------
@@ -277,7 +288,9 @@ def read_cycle_csv(path: str | PathLike, *, name: str | None = None,
     """Read a speed trace from CSV: time (s), speed (km/h) and optionally grade (%).
 
     The first row may be a header; columns are then found by name (containing ``time``,
-    ``speed``, ``grade``), otherwise they are time, speed[, grade] in that order. Blank lines
+    ``speed``, ``grade``), and every other named column is a measured channel
+    (:attr:`Cycle.channels`, e.g. ``parasitic_power_w``; an empty or ``nan`` value is "not
+    available"); without a header they are time, speed[, grade] in that order. Blank lines
     and lines starting with ``#`` are skipped. A bad row (not a number, not finite, a
     negative speed, a time not after the previous row's) raises :class:`InputError`
     naming the file and line; with ``on_error="skip"`` it is left out instead and listed
@@ -294,7 +307,8 @@ def read_cycle_csv(path: str | PathLike, *, name: str | None = None,
     except UnicodeDecodeError as exc:
         raise InputError("not a text (UTF-8) CSV file", path=path) from exc
     roles: tuple[int, int, int | None] | None = None
-    rows: list[tuple[float, float, float]] = []
+    channel_cols: dict[str, int] = {}
+    rows: list[tuple[float, ...]] = []
     rejected: list[tuple[int, str]] = []
 
     def reject(line: int, reason: str) -> None:
@@ -307,9 +321,12 @@ def read_cycle_csv(path: str | PathLike, *, name: str | None = None,
             continue
         if roles is None and not rows and not all(is_number(f) for f in fields if f.strip()):
             roles = _column_roles(fields, path, line)
+            channel_cols = {f.strip(): i for i, f in enumerate(fields)
+                            if i not in roles and f.strip()}
             continue
         time_i, speed_i, grade_i = roles or (0, 1, 2 if len(fields) > 2 else None)
-        need = max(i for i in (time_i, speed_i, grade_i) if i is not None) + 1
+        need = max(i for i in (time_i, speed_i, grade_i, *channel_cols.values())
+                   if i is not None) + 1
         if len(fields) < need:
             reject(line, f"expected {need} fields, found {len(fields)}")
             continue
@@ -317,6 +334,8 @@ def read_cycle_csv(path: str | PathLike, *, name: str | None = None,
             t = float(fields[time_i])
             v = float(fields[speed_i])
             g = float(fields[grade_i]) if grade_i is not None and fields[grade_i].strip() else 0.0
+            extra = tuple(float(fields[i]) if fields[i].strip() else math.nan
+                          for i in channel_cols.values())
         except ValueError:
             reject(line, f"not a number in {fields!r}")
             continue
@@ -327,18 +346,23 @@ def read_cycle_csv(path: str | PathLike, *, name: str | None = None,
         elif rows and t <= rows[-1][0]:
             reject(line, f"time {t} s is not after the previous row's {rows[-1][0]} s")
         else:
-            rows.append((t, v, g))
+            rows.append((t, v, g, *extra))
     if len(rows) < 2:
         raise InputError(f"a cycle needs at least two good rows, found {len(rows)}", path=path)
     data = np.array(rows)
     speed = data[:, 1] / KMH_PER_MS
+    channels = {label: data[:, 3 + k] for k, label in enumerate(channel_cols)}
     cycle = Cycle(data[:, 0], speed, data[:, 2] / 100.0, speed < STOP_SPEED_M_PER_S,
-                  name or path.stem, tuple(rejected))
+                  name or path.stem, tuple(rejected), channels)
     return cycle if dt_s is None else cycle.resample(dt_s)
 
 
 def write_cycle_csv(cycle: Cycle, path: str | PathLike) -> None:
-    """Write a cycle as CSV with a header: time_s, speed_km_per_h, grade_pct."""
-    data = np.column_stack((cycle.time_s, cycle.speed_m_per_s * KMH_PER_MS, cycle.grade * 100))
-    np.savetxt(path, data, delimiter=",", header="time_s,speed_km_per_h,grade_pct",
+    """Write a cycle as CSV with a header: time_s, speed_km_per_h, grade_pct, then its
+    channels by name (``nan`` where not available)."""
+    names = list(cycle.channels)
+    data = np.column_stack((cycle.time_s, cycle.speed_m_per_s * KMH_PER_MS, cycle.grade * 100,
+                            *(cycle.channels[k] for k in names)))
+    np.savetxt(path, data, delimiter=",",
+               header=",".join(["time_s", "speed_km_per_h", "grade_pct", *names]),
                comments="", fmt="%.10g")

@@ -21,6 +21,11 @@ therefore shows in SPN 513 and not in SPN 514 — the gap identification has to 
 Besides the periodic traffic the bus carries Address Claimed (J1939-81) from every ECU at
 the start, EC1 every 5 s as a BAM (J1939-21 §5.10.3), traffic busmap's DBC does not know
 (a proprietary PGN, DM1), and a node that sends only "not available".
+
+What differs from bus to bus comes from the bus file's ``[synth]`` table over pipeline.toml's
+``[synth]`` (:func:`bus_config`): source addresses, message periods (``periods_s``), axle
+load shares, EC1's reference torque. ``omit`` (``busmap synth --omit``) leaves whole
+messages out, or single signals (sent as "not available"); all of it is in truth.json.
 """
 from __future__ import annotations
 
@@ -39,15 +44,16 @@ from simulation.route import Route
 REPO = Path(__file__).resolve().parents[1]
 DBC_PATH = REPO / "dbc" / "j1939.dbc"
 
-#: (message, sender key in [synth], period s): J1939-71's rates for each message.
+#: (message, sender key in [synth]) in the order they are laid out; their periods are
+#: ``[synth.periods_s]`` (J1939-71's rates), a bus file's ``[synth.periods_s]`` overrides.
 SCHEDULE = (
-    ("EEC1", "engine_sa", 0.020), ("ETC1", "transmission_sa", 0.010),
-    ("EEC2", "engine_sa", 0.050), ("LFE", "engine_sa", 0.100),
-    ("CCVS", "cab_sa", 0.100), ("ETC2", "transmission_sa", 0.100),
-    ("EBC1", "brakes_sa", 0.100), ("EEC3", "engine_sa", 0.250),
-    ("AMB", "engine_sa", 1.0), ("ET1", "engine_sa", 1.0), ("FD", "engine_sa", 1.0),
-    ("VW", "body_sa", 1.0), ("VP", "navigation_sa", 0.2), ("VDS", "navigation_sa", 0.2),
+    ("EEC1", "engine_sa"), ("ETC1", "transmission_sa"), ("EEC2", "engine_sa"),
+    ("LFE", "engine_sa"), ("CCVS", "cab_sa"), ("ETC2", "transmission_sa"),
+    ("EBC1", "brakes_sa"), ("EEC3", "engine_sa"), ("AMB", "engine_sa"), ("ET1", "engine_sa"),
+    ("FD", "engine_sa"), ("VW", "body_sa"), ("VP", "navigation_sa"), ("VDS", "navigation_sa"),
 )
+#: Messages ``omit`` may leave out: the periodic ones and EC1 (its BAM).
+OMITTABLE = tuple(m for m, _ in SCHEDULE) + ("EC1",)
 #: J1939-81 NAME function of each sender (industry group 0, global functions 0–127 and a
 #: proprietary one ≥ 128 for the unknown node); busmap's assumption of a plausible bus.
 NAME_FUNCTIONS = {"engine_sa": 0, "transmission_sa": 3, "brakes_sa": 9, "cab_sa": 23,
@@ -69,7 +75,92 @@ FIRST_FRAME_S = 0.3
 FAN_OFF, FAN_ON_COOLING = 0, 1
 #: A shift counts as "in process" (SPN 574) this long after the gear changed, s.
 SHIFT_DURATION_S = 0.6
+#: What a bus file's ``[synth]`` table may set (over pipeline.toml ``[synth]``):
+#: the source addresses, ``periods_s`` {message: s}, ``axle_load_shares`` (one per axle,
+#: front to back) and ``reference_torque_nm`` (EC1 SPN 544; default the full-load maximum).
+BUS_SYNTH_KEYS = (*NAME_FUNCTIONS, "periods_s", "axle_load_shares", "reference_torque_nm")
 
+
+def bus_synth_overrides(table: dict, path=None) -> dict:
+    """A bus file's ``[synth]`` table, checked: known keys, addresses 0–253, periods > 0 of
+    known messages, axle shares summing to 1; an :class:`InputError` names the file."""
+    from acquisition.errors import InputError
+
+    unknown = sorted(set(table) - set(BUS_SYNTH_KEYS))
+    if unknown:
+        raise InputError(f"[synth] has unknown key(s) {', '.join(unknown)}; known: "
+                         f"{', '.join(BUS_SYNTH_KEYS)}", path=path)
+    for key in NAME_FUNCTIONS:
+        if key in table and not (isinstance(table[key], int) and 0 <= table[key] <= 253):
+            raise InputError(f"[synth] {key} = {table[key]!r}: a source address is 0-253",
+                             path=path)
+    periods = table.get("periods_s", {})
+    if not isinstance(periods, dict):
+        raise InputError("[synth] periods_s must be a table {message = seconds}", path=path)
+    messages = [m for m, _ in SCHEDULE]
+    for msg, period in periods.items():
+        if msg not in messages:
+            raise InputError(f"[synth.periods_s] unknown message {msg!r}; known: "
+                             f"{', '.join(messages)}", path=path)
+        if not (isinstance(period, (int, float)) and period > 0):
+            raise InputError(f"[synth.periods_s] {msg} = {period!r}: a period is > 0 s", path=path)
+    shares = table.get("axle_load_shares")
+    if shares is not None and (not shares or abs(sum(shares) - 1.0) > 1e-6
+                               or min(shares) <= 0):
+        raise InputError(f"[synth] axle_load_shares {shares!r}: positive shares summing to 1",
+                         path=path)
+    ref = table.get("reference_torque_nm")
+    if ref is not None and not (isinstance(ref, (int, float)) and ref > 0):
+        raise InputError(f"[synth] reference_torque_nm = {ref!r}: must be > 0 N m", path=path)
+    return dict(table)
+
+
+def bus_config(cfg: dict, bus) -> dict:
+    """pipeline.toml's ``[synth]`` (``cfg``) with the bus file's ``[synth]`` over it (the
+    ``periods_s`` table merged message by message)."""
+    over = dict(getattr(bus, "synth", {}) or {})
+    merged = {**cfg, **over}
+    merged["periods_s"] = {**cfg["periods_s"], **over.get("periods_s", {})}
+    return merged
+
+
+def parse_omit(text, known_signals: dict[str, set[str]] | None = None) -> set[str]:
+    """``'VW,EC1,VDS.pitch_deg'`` -> {'VW', 'EC1', 'VDS.pitch_deg'}: whole messages (of
+    :data:`OMITTABLE`) or ``MESSAGE.signal`` (a DBC signal of one of them); a list is taken
+    as it is. Raises :class:`BusmapError` naming what is unknown."""
+    from acquisition.errors import BusmapError
+
+    if text is None:
+        return set()
+    items = ({str(x).strip() for x in text} if isinstance(text, (list, tuple, set))
+             else {x.strip() for x in str(text).split(",") if x.strip()})
+    if known_signals is None:
+        known_signals = {m: set(enc.signals) for m, enc in DatabaseEncoder(DBC_PATH).messages.items()
+                         if m in OMITTABLE}
+    bad = []
+    for item in items:
+        msg, _, sig = item.partition(".")
+        if msg not in OMITTABLE or (sig and sig not in known_signals.get(msg, set())):
+            bad.append(item)
+    if bad:
+        raise BusmapError(f"--omit: unknown message or signal {', '.join(sorted(bad))}; messages: "
+                          f"{', '.join(OMITTABLE)} (or MESSAGE.signal with a DBC signal name)")
+    return items
+
+
+def fuel_signal_delay_s(lag_s: float, average_s: float, step_s: float = 0.01) -> float:
+    """Mean delay of the LFE fuel-rate signal behind the true fuel rate, s: the group delay
+    at zero frequency of the two filters of :func:`fuel_rate_signal` on its ``step_s``
+    grid — the first-order lag y[k] = a y[k−1] + (1 − a) x[k], a = exp(−dt/τ), delays by
+    a·dt/(1 − a) (≈ τ − dt/2), the causal moving average over W = round(w/dt) samples by
+    (W − 1)·dt/2 (≈ w/2). Total ≈ τ + w/2 (Oppenheim & Schafer, *Discrete-Time Signal
+    Processing*, 3rd ed., §5.1.2: group delay)."""
+    lag = 0.0
+    if lag_s > 0:
+        a = math.exp(-step_s / lag_s)
+        lag = a * step_s / (1.0 - a)
+    window = max(1, int(round(average_s / step_s)))
+    return lag + (window - 1) * step_s / 2.0
 
 @dataclass
 class Synthesis:
@@ -136,7 +227,12 @@ class _Sampler:
 
 # ---- the engine's own data (EC1) -----------------------------------------------------------
 def reference_torque_nm(bus) -> float:
-    """SPN 544 engine reference torque: the engine's maximum torque, rounded to 1 N m."""
+    """SPN 544 engine reference torque: the bus file's ``[synth] reference_torque_nm`` if it
+    sets one (an engine's reference torque need not be its maximum), else the engine's
+    maximum torque, rounded to 1 N m."""
+    given = (getattr(bus, "synth", {}) or {}).get("reference_torque_nm")
+    if given is not None:
+        return float(given)
     return float(round(float(np.max(bus.engine.full_load.full_load_torque_nm))))
 
 
@@ -397,7 +493,9 @@ def synthesize(sim, bus, route: Route, cfg: dict, *, seed: int, noise: bool = Tr
 
     ``noise=False`` switches off sensor and GPS noise (faults stay: they are listed in
     :attr:`Synthesis.faults`), so every other value decodes to the truth within half its
-    resolution.
+    resolution. ``cfg["omit"]`` (optional) names messages left out and ``MESSAGE.signal``s
+    sent as "not available"; the random draws are the same as without it, so the rest of
+    the recording is frame for frame the same.
     """
     rng = np.random.default_rng(seed)
     enc = DatabaseEncoder(dbc_path)
@@ -412,9 +510,11 @@ def synthesize(sim, bus, route: Route, cfg: dict, *, seed: int, noise: bool = Tr
     out = Synthesis(frames=None, reference_torque_nm=ref)  # type: ignore[arg-type]
     noise_cfg = cfg if noise else {**cfg, "noise_sigma": {}}
     jitter = cfg["jitter_s"]
-    for name, sender, period in SCHEDULE:
+    omit = set(cfg.get("omit", ()))
+    for name, sender in SCHEDULE:
+        period = cfg["periods_s"][name]
         if name == "VW":
-            _add_vw(frames, enc["VW"], s, noise_cfg, rng, end_s, out)
+            _add_vw(frames, enc["VW"], s, noise_cfg, rng, end_s, out, omit)
             continue
         t = _schedule(period, end_s, jitter, rng, frames)
         if name == "VP":  # VP and VDS come from one GPS fix
@@ -428,27 +528,45 @@ def synthesize(sim, bus, route: Route, cfg: dict, *, seed: int, noise: bool = Tr
             truth = _clean(message_values(name, t, s, bus, route, {**ctx, "gps": ctx["gps"]["true"]}))
         values = _add_noise(values, name, noise_cfg, rng)
         values = _inject_faults(values, name, enc[name], len(t), cfg, rng, out.faults)
+        values = _omit_signals(values, name, omit)
+        out.truth[name] = {"time_s": t, **truth}
+        if name in omit:  # drawn as usual (the rest stays the same), never sent
+            continue
         payload = enc[name].encode(values, len(t))
         frames.add(t, enc[name].plan.pgn, cfg[sender], payload,
                    priority=(enc[name].plan.frame_id >> 26) & 7)
-        out.truth[name] = {"time_s": t, **truth}
         out.frames_per_message[name] = len(t)
-    out.ec1 = _add_ec1_bam(frames, enc["EC1"], bus, cfg, end_s)
+    out.ec1 = _add_ec1_bam(frames, enc["EC1"], bus, cfg, end_s, send="EC1" not in omit)
     _add_address_claims(frames, cfg)
     out.silent_frames = _add_other_nodes(frames, enc, cfg, rng, end_s)
     out.frames = frames.batch()
     return out
 
 
+def _omit_signals(values: dict, name: str, omit: set[str]) -> dict:
+    """The signals ``omit`` names (``MESSAGE.signal``) of this message set to "not
+    available" (NaN: the encoder sends all ones, J1939-71 §5.1.2)."""
+    out = dict(values)
+    n = len(np.atleast_1d(next(iter(values.values())))) if values else 0
+    for item in omit:
+        msg, _, sig = item.partition(".")
+        if msg == name and sig:
+            out.pop(f"raw:{sig}", None)
+            out[sig] = np.full(n, np.nan)
+    return out
+
+
 def _add_vw(frames: _Frames, enc: MessageEncoder, s: _Sampler, cfg: dict, rng, end_s: float,
-            out: Synthesis) -> None:
-    """One VW per axle per second, each axle on its own schedule."""
+            out: Synthesis, omit: set[str] = frozenset()) -> None:
+    """One VW per axle per period (``periods_s.VW``), each axle on its own schedule."""
     truth = []
     for axle, share in enumerate(cfg["axle_load_shares"]):
-        t = _schedule(1.0, end_s, cfg["jitter_s"], rng, frames)
+        t = _schedule(cfg["periods_s"]["VW"], end_s, cfg["jitter_s"], rng, frames)
         values = vw_values(t, s, axle, share)
         truth.append((t, axle, _clean(values)["axle_weight_kg"]))
-        values = _add_noise(values, "VW", cfg, rng)
+        values = _omit_signals(_add_noise(values, "VW", cfg, rng), "VW", omit)
+        if "VW" in omit:
+            continue
         frames.add(t, enc.plan.pgn, cfg["body_sa"], enc.encode(values, len(t)),
                    priority=(enc.plan.frame_id >> 26) & 7)
     t = np.concatenate([a for a, _, _ in truth])
@@ -456,12 +574,15 @@ def _add_vw(frames: _Frames, enc: MessageEncoder, s: _Sampler, cfg: dict, rng, e
     out.truth["VW"] = {"time_s": t[order],
                        "axle": np.concatenate([np.full(len(a), k) for a, k, _ in truth])[order],
                        "axle_weight_kg": np.concatenate([w for _, _, w in truth])[order]}
-    out.frames_per_message["VW"] = len(t)
+    if "VW" not in omit:
+        out.frames_per_message["VW"] = len(t)
 
 
-def _add_ec1_bam(frames: _Frames, enc: MessageEncoder, bus, cfg: dict, end_s: float) -> dict:
+def _add_ec1_bam(frames: _Frames, enc: MessageEncoder, bus, cfg: dict, end_s: float,
+                 send: bool = True) -> dict:
     """EC1 (39 bytes) every ``ec1_period_s`` as a BAM: TP.CM then TP.DT packets
-    ``bam_packet_gap_s`` apart (J1939-21 §5.10.3; unused bytes of the last packet 0xFF)."""
+    ``bam_packet_gap_s`` apart (J1939-21 §5.10.3; unused bytes of the last packet 0xFF).
+    ``send=False``: the values only (EC1 omitted)."""
     values = ec1_values(bus)
     payload = enc.encode(values, 1)[0].tobytes()
     packets = -(-len(payload) // 7)
@@ -471,6 +592,8 @@ def _add_ec1_bam(frames: _Frames, enc: MessageEncoder, bus, cfg: dict, end_s: fl
                                  for k in range(packets)), np.uint8).reshape(packets, 8)
     gap = cfg["bam_packet_gap_s"]
     starts = frames.quantise(np.arange(1.0, end_s - packets * gap - 0.01, cfg["ec1_period_s"]))
+    if not send:
+        starts = starts[:0]
     if len(starts):
         frames.add(starts, PGN_TP_CM, cfg["engine_sa"], np.tile(np.frombuffer(cm, np.uint8), (len(starts), 1)), 7)
         dt_times = frames.quantise((starts[:, None] + gap * (1 + np.arange(packets))[None, :]).ravel())
@@ -595,8 +718,8 @@ def effect_consumption(sim, effects: set[str], rerun=None) -> dict:
     out = {}
     for effect in sorted(effects):
         entry: dict = {}
-        column = AUX_POWER_COLUMNS.get(effect)
-        if column is not None:
+        column = AUX_POWER_COLUMNS.get(effect, f"{effect}_power_w")
+        if column in sim.columns:
             entry["energy_kwh"] = integral(t, sim[column].to_numpy()) / 3.6e6
         if rerun is not None:
             without = totals(rerun(set(effects) - {effect}))
@@ -631,23 +754,39 @@ def _plain(obj):
     return repr(obj)
 
 
+def portable_path(file, out_dir: Path) -> str:
+    """A path for truth.json that holds no machine path: relative to ``out_dir`` when both
+    lie in busmap's repository (``../../simulation/buses/city12.toml``), else the file name."""
+    import os
+
+    file, out = Path(file).resolve(), Path(out_dir).resolve()
+    if file.is_relative_to(REPO) and out.is_relative_to(REPO):
+        return Path(os.path.relpath(file, out)).as_posix()
+    return file.name
+
+
 def build_truth(*, bus, route: Route, sim, summary, synthesis: Synthesis, cfg: dict,
                 seed: int, cycle_arg: str, minutes, mode: str, effects: set[str],
                 consumption: dict, tile_file: str, noise: bool,
-                altitude_tolerance_m: float) -> dict:
-    """truth.json: every true value behind the recording."""
+                altitude_tolerance_m: float, out_dir: Path | None = None,
+                known_arg: str | None = None) -> dict:
+    """truth.json: every true value behind the recording (paths relative to ``out_dir``)."""
     from simulation.maps import to_json_dict
 
     road, gb = bus.road, bus.gearbox
     shares = list(cfg["axle_load_shares"])
-    known = set(bus.auxiliaries.known)
+    known = set(bus.auxiliaries.known) | {e.name for e in bus.effects if e.known_to_engine}
+    delay = fuel_signal_delay_s(cfg["fuel_lag_s"], cfg["fuel_average_s"])
+    sources = ({k: portable_path(v, out_dir) for k, v in bus.source.items()}
+               if out_dir is not None else {k: Path(v).name for k, v in bus.source.items()})
     where = route.at_distance(sim["distance_m"].to_numpy())
     faults = {k: {"outlier": int(len(v["outlier"])), "not_available": int(len(v["not_available"]))}
               for k, v in synthesis.faults.items()}
     return _plain({
         "source": "busmap synth", "seed": seed, "cycle": cycle_arg, "cycle_name": route.cycle.name,
         "minutes": minutes, "mode": mode, "noise": noise,
-        "bus": {"name": bus.name, **bus.source},
+        "bus": {"name": bus.name, **sources},
+        "fuel_signal_delay_s": delay,
         "vehicle": {"mass_kg": road.mass_kg, "f": road.f, "k_s_per_m": road.k_s_per_m,
                     "w_s2_per_m2": road.w_s2_per_m2, "cd": road.cd,
                     "frontal_area_m2": road.frontal_area_m2,
@@ -660,11 +799,17 @@ def build_truth(*, bus, route: Route, sim, summary, synthesis: Synthesis, cfg: d
                     "max_brake_force_n": bus.max_brake_force_n,
                     "neutral_at_stop": bus.neutral_at_stop},
         "engine": {"reference_torque_nm": synthesis.reference_torque_nm,
+                   "reference_torque_source": ("bus file [synth] reference_torque_nm"
+                                               if bus.synth.get("reference_torque_nm") is not None
+                                               else "full-load maximum"),
+                   "max_torque_nm": float(np.max(bus.engine.full_load.full_load_torque_nm)),
+                   "truth_engine": bus.truth_engine,
                    "idle_speed_rpm": bus.engine.idle_speed_rpm,
                    "inertia_kg_m2": bus.engine.inertia_kg_m2,
                    "ambient_exponents": bus.engine.ambient_exponents,
                    "ec1": synthesis.ec1["values"], "ec1_payload_hex": synthesis.ec1["payload_hex"],
                    "known_auxiliaries": sorted(known),
+                   "known_argument": known_arg,
                    "lhv_j_per_g": bus.lhv_j_per_g,
                    "fuel_density_kg_per_m3": bus.fuel_density_kg_per_m3},
         "maps": {"fuel_map": to_json_dict(bus.engine.fuel_map),
@@ -674,6 +819,7 @@ def build_truth(*, bus, route: Route, sim, summary, synthesis: Synthesis, cfg: d
                            "converter": "truth.vtcc"}},
         "shift": bus.shift, "auxiliaries": bus.auxiliaries, "ambient": bus.ambient,
         "idle_governor": bus.idle_governor,
+        "data_effects": [e.to_dict() for e in bus.effects],
         "effects": {name: {**entry, "known_to_engine": name in known}
                     for name, entry in consumption.items()},
         "active_effects": sorted(effects),
@@ -697,12 +843,17 @@ def build_truth(*, bus, route: Route, sim, summary, synthesis: Synthesis, cfg: d
                      "noise_sigma": cfg.get("noise_sigma", {}) if noise else {},
                      "jitter_s": cfg["jitter_s"], "fuel_lag_s": cfg["fuel_lag_s"],
                      "fuel_average_s": cfg["fuel_average_s"],
+                     "fuel_signal_delay_s": delay,
+                     "omitted": {"messages": sorted(x for x in cfg.get("omit", ()) if "." not in x),
+                                 "signals": sorted(x for x in cfg.get("omit", ()) if "." in x)},
                      "gps": {k: cfg[k] for k in ("gps_sigma_m", "gps_correlation_s", "gps_white_m",
                                                  "gps_altitude_factor", "gps_speed_sigma_km_per_h")}
                      if noise else {}},
         "frames": {"total": len(synthesis.frames), "per_message": synthesis.frames_per_message,
                    "ec1_broadcasts": synthesis.ec1["broadcasts"]},
         "source_addresses": {k: cfg[k] for k in NAME_FUNCTIONS},
+        "periods_s": dict(cfg["periods_s"]),
+        "senders": {name: sender for name, sender in SCHEDULE},
     })
 
 
@@ -746,17 +897,23 @@ def synth_config(settings) -> dict:
     cfg = {k: v for k, v in settings.section("synth").items() if not isinstance(v, dict)}
     cfg["noise_sigma"] = dict(settings.section("synth.sensor_noise"))
     cfg["route"] = dict(settings.section("synth.route"))
+    cfg["periods_s"] = dict(settings.section("synth.periods_s"))
     return cfg
 
 
 def generate(out_dir: Path, *, bus, cfg: dict, cycle_arg: str, minutes, seed: int,
              effects: set[str] | None, simulate_fn, noise: bool | None = None,
-             write_log: bool | None = None, effect_runs: bool = True, log=print) -> dict:
+             write_log: bool | None = None, effect_runs: bool = True, log=print,
+             omit=None, known: str | set[str] | None = None) -> dict:
     """Drive the bus, put it on the bus, write everything into ``out_dir``; returns the truth.
 
     ``simulate_fn(bus, cycle, mode=, effects=, seed=) -> (table, summary)`` is
     :func:`simulation.vehicle.simulate` (tests may pass a stand-in). ``effects=None`` means
-    the bus file's enabled effects.
+    the bus file's enabled effects. ``cfg`` is pipeline.toml's ``[synth]``; the bus file's
+    ``[synth]`` goes over it (:func:`bus_config`). ``omit``: messages and ``MESSAGE.signal``s
+    left out (:func:`parse_omit`); ``known``: what the engine controller knows of
+    (:meth:`~simulation.bus.BusParameters.with_known`: ``"all"``, ``"none"``, names; None:
+    the bus file's).
     """
     import json
     import time
@@ -765,12 +922,18 @@ def generate(out_dir: Path, *, bus, cfg: dict, cycle_arg: str, minutes, seed: in
     from simulation.maps import write_vfld, write_vmap, write_vtcc
 
     t0 = time.perf_counter()
+    cfg = {**bus_config(cfg, bus), "omit": sorted(parse_omit(omit))}
+    known_arg = None if known is None else (known if isinstance(known, str)
+                                            else ",".join(sorted(known)))
+    if known is not None:
+        bus = bus.with_known(known)
     noise = cfg["noise"] if noise is None else noise
     write_log = cfg["write_log"] if write_log is None else write_log
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     route = make_route(cycle_arg, minutes, seed, cfg["route"])
-    active = set(bus.auxiliaries.enabled) if effects is None else set(effects)
+    active = (set(bus.auxiliaries.enabled) | bus.effect_names if effects is None
+              else set(effects))
     mode = cfg["mode"]
     log(f"simulating {route.cycle.name}: {route.cycle.duration_s / 60:.1f} min, "
         f"{route.cycle.distance_m / 1000:.2f} km, effects {', '.join(sorted(active)) or 'none'}")
@@ -799,7 +962,8 @@ def generate(out_dir: Path, *, bus, cfg: dict, cycle_arg: str, minutes, seed: in
     truth = build_truth(bus=bus, route=route, sim=sim, summary=summary, synthesis=synthesis,
                         cfg=cfg, seed=seed, cycle_arg=cycle_arg, minutes=minutes, mode=mode,
                         effects=active, consumption=consumption, tile_file=tile.name,
-                        noise=noise, altitude_tolerance_m=cfg["altitude_tolerance_m"])
+                        noise=noise, altitude_tolerance_m=cfg["altitude_tolerance_m"],
+                        out_dir=out_dir, known_arg=known_arg)
     truth["route"].update({"grade_runs": runs, "grade_mismatch_max": mismatch})
     (out_dir / "truth.json").write_text(json.dumps(truth, indent=1) + "\n")
     log(f"{len(synthesis.frames):,} frames, {truth['totals']['fuel_l']:.2f} l over "

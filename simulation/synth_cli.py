@@ -34,6 +34,14 @@ def synth_command(sub) -> None:
     p.add_argument("--no-noise", action="store_true",
                    help="a clean bus: no sensor or GPS noise (faults and jitter stay)")
     p.add_argument("--no-log", action="store_true", help="write no candump -L copy")
+    p.add_argument("--omit", default=None,
+                   help="comma-separated messages (VW, EC1, ...) to leave out, or MESSAGE.signal "
+                        "to send as 'not available' (e.g. VDS.pitch_deg); 'none' for nothing; "
+                        "default [synth] omit")
+    p.add_argument("--known", default=None,
+                   help="what the engine controller knows of (in SPN 514/2978): 'all' (the "
+                        "recording hides nothing), 'none', 'bus' (the bus file's), or a "
+                        "comma-separated list of auxiliaries/effects; default [synth] known")
     p.set_defaults(func=run)
 
 
@@ -51,6 +59,18 @@ def parse_effects(text, known) -> set[str] | None:
     if bad:
         raise BusmapError(f"unknown effect(s) {', '.join(bad)}; known: {', '.join(sorted(known))}")
     return names
+
+
+def parse_known(text):
+    """``'bus'``/None -> None (the bus file's); ``'all'``, ``'none'``; ``'a,b'`` -> {'a', 'b'}."""
+    if text is None or (isinstance(text, str) and text.strip() == "bus"):
+        return None
+    if isinstance(text, (list, tuple)):
+        return {str(x).strip() for x in text}
+    text = text.strip()
+    if text in ("all", "none"):
+        return text
+    return {x.strip() for x in text.split(",") if x.strip()}
 
 
 def run(args) -> int:
@@ -72,8 +92,14 @@ def run(args) -> int:
     if minutes is not None and minutes <= 0:
         raise BusmapError(f"--minutes must be positive, not {minutes:g}")
     bus_path = args.bus or settings.resolve(cfg["bus"])
-    effects = parse_effects(args.effects if args.effects is not None else cfg["effects"], EFFECTS)
-    generate(args.output, bus=load_bus(bus_path), cfg=cfg, cycle_arg=cycle, minutes=minutes,
+    bus = load_bus(bus_path)
+    effects = parse_effects(args.effects if args.effects is not None else cfg["effects"],
+                            EFFECTS | bus.effect_names)
+    omit = args.omit if args.omit is not None else cfg["omit"]
+    omit = None if isinstance(omit, str) and omit.strip().lower() == "none" else omit
+    known = parse_known(args.known if args.known is not None else cfg["known"])
+    generate(args.output, bus=bus, cfg=cfg, cycle_arg=cycle, minutes=minutes, omit=omit,
+             known=known,
              seed=cfg["seed"] if args.seed is None else args.seed, effects=effects,
              simulate_fn=simulate, noise=False if args.no_noise else None,
              write_log=False if args.no_log else None)

@@ -4,7 +4,8 @@ Chain of parts, each from its own module (units and references there)::
 
     driver ─► pedal/brake ─► engine (fuel map, limits, idle governor, fuel cut, ambient)
           └─► TCU (gear, lockup) ─► converter (Eq. 4–8) ─► gearbox ─► axle ─► wheel
-    auxiliaries (alternator, fan + coolant, A/C, air compressor, steering) load the crank.
+    auxiliaries (alternator, fan + coolant, A/C, air compressor, steering) load the crank,
+    and so do the bus file's effects given as data (``[[effects]]``, simulation/effects.py).
 
 Road load (Yılmazlar & Taymaz 2024; :mod:`simulation.roadload`)::
 
@@ -215,20 +216,31 @@ class _Tables:
 
 
 def _effects(bus: BusParameters, effects) -> frozenset[str]:
-    chosen = bus.auxiliaries.enabled if effects is None else frozenset(effects)
-    bad = sorted(chosen - EFFECTS)
+    """The effects on: the bus's enabled ones and all its data effects (``effects=None``),
+    or those named."""
+    every = EFFECTS | bus.effect_names
+    chosen = (bus.auxiliaries.enabled | bus.effect_names if effects is None
+              else frozenset(effects))
+    bad = sorted(chosen - every)
     if bad:
         raise BusmapError(f"unknown effect(s) {', '.join(bad)}; "
-                          f"known: {', '.join(sorted(EFFECTS))}")
+                          f"known: {', '.join(sorted(every))}")
     return chosen
 
 
 class _Auxiliaries:
     """The auxiliaries' states, stepped once per step on floats; powers in W."""
 
-    def __init__(self, bus: BusParameters, on: frozenset[str], seed) -> None:
+    def __init__(self, bus: BusParameters, on: frozenset[str], seed, cycle: Cycle | None = None,
+                 ) -> None:
         a = bus.auxiliaries
         self.on = on
+        # Data effects: one step function each, over the cycle's channels.
+        self.data = [(e, e.stepper(cycle.channels if cycle is not None else None))
+                     for e in bus.effects if e.name in on]
+        steps = len(cycle) if cycle is not None else 0
+        self.data_cols = {e.name: [0.0] * steps for e, _ in self.data}
+        self.data_w = self.data_known_w = 0.0
         self.alt_w = a.alternator_electrical_load_w / a.alternator_efficiency
         self.cooling = CoolingSystem(a.fan, a.coolant, a.initial_coolant_degc + 273.15)
         phase = float(np.random.default_rng(seed).uniform()) if seed is not None else 0.0
@@ -243,6 +255,18 @@ class _Auxiliaries:
         self.fan_engaged = False
         self.aircon_on = False
         self.fan_speed_rpm = 0.0
+
+    def step_data(self, i: int, n: float) -> None:
+        """The data effects' powers at step ``i`` and engine speed n: their sum ``data_w``
+        and the part the engine controller knows of ``data_known_w``, W."""
+        total = known = 0.0
+        for effect, power_of in self.data:
+            p = power_of(i, n)
+            self.data_cols[effect.name][i] = p
+            total += p
+            if effect.known_to_engine:
+                known += p
+        self.data_w, self.data_known_w = total, known
 
     def step(self, dt: float, n: float, v: float, brake: float, fuel_power_w: float):
         """Powers (alternator, fan, aircon, air compressor, steering), W, at engine speed n."""
@@ -273,7 +297,7 @@ def _forward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
     from simulation.gearbox import Tcu
 
     tab = _Tables(bus, "ambient" in on)
-    aux = _Auxiliaries(bus, on, seed)
+    aux = _Auxiliaries(bus, on, seed, cycle)
     road, eng, gb = bus.road, bus.engine, bus.gearbox
     m, m_eff = road.mass_kg, road.effective_mass_kg
     rho = bus.ambient.air_density_kg_per_m3
@@ -354,6 +378,9 @@ def _forward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
         # Auxiliaries at last step's engine speed (a 0.1 s lag, far below their time scales).
         p_alt, p_fan, p_ac, p_air, p_st = aux.step(dt, n_prev, v, brake, fuel_power)
         p_aux = p_alt + p_fan + p_ac + p_air + p_st
+        if aux.data:
+            aux.step_data(i, n_prev)
+            p_aux += aux.data_w
         t_aux = p_aux / (n_prev * RAD_S_PER_RPM) if n_prev > ENGINE_RUNNING_RPM else 0.0
         # Idle governor (engine.IdleGovernor on floats), evaluated at the new speed inside
         # the implicit step: the indicated torque it asks for is gov_0 − gov_k · n.
@@ -436,7 +463,8 @@ def _forward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
                     + (p_fan if "fan" in known else 0.0)
                     + (p_ac if "aircon" in known else 0.0)
                     + (p_air if "air_compressor" in known else 0.0)
-                    + (p_st if "steering" in known else 0.0)) / (n * RAD_S_PER_RPM)
+                    + (p_st if "steering" in known else 0.0) + aux.data_known_w)
+                   / (n * RAD_S_PER_RPM)
                    if n > ENGINE_RUNNING_RPM else 0.0)
         c_nt[i], c_no[i], c_nu[i], c_mu[i], c_tt[i], c_to[i] = n_t, n_out, nu, mu, t_turb, t_o
         c_fw[i], c_fb[i], c_fr[i], c_fa[i], c_fg[i] = f_w, f_b, f_roll, f_aero, f_grade
@@ -450,6 +478,7 @@ def _forward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
     cols["gear"] = np.asarray(cols["gear"], np.int64)
     for k in ("lockup", "fan_engaged", "aircon_engaged"):
         cols[k] = np.asarray(cols[k], bool)
+    cols.update({f"{k}_power_w": v for k, v in aux.data_cols.items()})
     stats = {"gear_shifts": tcu.shifts, "engine_speed_clamped_steps": clamped, "unmet_steps": 0,
              "ambient_factor": tab.fac}
     return cols, stats
@@ -534,7 +563,7 @@ def _backward_powertrain(bus, tab, n_out, gear, lock, t_o_req) -> dict:
 
 def _backward_loop(bus, tab, cycle, on, seed, demand, n_out, gear, lock, pt, t_o_req):
     """Auxiliaries, engine limits and brakes along the trace (sequential states)."""
-    aux = _Auxiliaries(bus, on, seed)
+    aux = _Auxiliaries(bus, on, seed, cycle)
     eng = bus.engine
     steps = len(cycle)
     dt = np.diff(cycle.time_s, append=cycle.time_s[-1] + cycle.time_s[-1] - cycle.time_s[-2])
@@ -557,8 +586,10 @@ def _backward_loop(bus, tab, cycle, on, seed, demand, n_out, gear, lock, pt, t_o
     v_l, dt_l, br_l = cycle.speed_m_per_s.tolist(), dt.tolist(), brake_guess.tolist()
     for i in range(steps):
         powers = aux.step(dt_l[i], n_l[i], v_l[i], br_l[i], fuel_power)
+        if aux.data:
+            aux.step_data(i, n_l[i])
         wi = n_l[i] * RAD_S_PER_RPM
-        t_aux = sum(powers) / wi if n_l[i] > ENGINE_RUNNING_RPM else 0.0
+        t_aux = (sum(powers) + aux.data_w) / wi if n_l[i] > ENGINE_RUNNING_RPM else 0.0
         t_i = tp_l[i] + tj_l[i] + tf_l[i] + t_aux
         if t_i < 0.0:
             t_i = 0.0  # fuel cut: the engine gives its drag, the brakes the rest
@@ -570,8 +601,9 @@ def _backward_loop(bus, tab, cycle, on, seed, demand, n_out, gear, lock, pt, t_o
         for key, p in zip(("alt", "fan", "ac", "air", "st"), powers):
             out[key][i] = p
         out["t_aux"][i] = t_aux
-        out["t_known"][i] = sum(p for name, p in zip(AUXILIARIES_ORDER, powers)
-                                if name in known) / wi if n_l[i] > ENGINE_RUNNING_RPM else 0.0
+        out["t_known"][i] = (sum(p for name, p in zip(AUXILIARIES_ORDER, powers)
+                                 if name in known) + aux.data_known_w) / wi \
+            if n_l[i] > ENGINE_RUNNING_RPM else 0.0
         out["t_i"][i] = t_i
         out["cool"][i] = aux.cooling.coolant_k - 273.15
         out["nf"][i] = aux.fan_speed_rpm
@@ -622,6 +654,7 @@ def _backward_loop(bus, tab, cycle, on, seed, demand, n_out, gear, lock, pt, t_o
         "fan_engaged": fan_on, "aircon_engaged": ac_on, "fan_speed_rpm": out["nf"],
         "coolant_temp_degc": out["cool"], "full_load_torque_nm": tfl,
         "driver_demand_indicated_torque_nm": out["t_i"],
+        **{f"{k}_power_w": np.asarray(v) for k, v in aux.data_cols.items()},
     }
     stats = {"gear_shifts": int(np.count_nonzero(np.diff(gear[gear > 0]))),
              "engine_speed_clamped_steps": 0, "unmet_steps": unmet, "ambient_factor": tab.fac}
@@ -688,14 +721,18 @@ def _finish(bus: BusParameters, cycle: Cycle, cols: dict, stats: dict, mode: str
                              "grade_force_n", "fan_speed_rpm", "full_load_torque_nm",
                              "driver_demand_indicated_torque_nm")},
         "fuel_map_extrapolated": outside,
+        **{f"{e.name}_power_w": c[f"{e.name}_power_w"] for e in bus.effects if e.name in on},
     }
     df = pl.DataFrame(frame)
     summary = _summary(bus, cycle, df, dt, stats, mode, on, extrapolated, m_eff)
     return df, summary
 
 
-def energy_terms(df: pl.DataFrame, dt_s: np.ndarray, effective_mass_kg: float) -> dict:
-    """The energy balance's terms, J, from a result's columns (rectangle rule, row values)."""
+def energy_terms(df: pl.DataFrame, dt_s: np.ndarray, effective_mass_kg: float,
+                 data_effects: tuple[str, ...] = ()) -> dict:
+    """The energy balance's terms, J, from a result's columns (rectangle rule, row values);
+    ``data_effects`` names the data effects whose ``<name>_power_w`` columns count as
+    auxiliaries too."""
     col = lambda k: df[k].to_numpy().astype(float)  # noqa: E731
     w = col("engine_speed_rpm") * RAD_S_PER_RPM
     wt = col("turbine_speed_rpm") * RAD_S_PER_RPM
@@ -706,7 +743,7 @@ def energy_terms(df: pl.DataFrame, dt_s: np.ndarray, effective_mass_kg: float) -
     p_turb = col("turbine_torque_nm") * wt
     p_out = col("gearbox_output_torque_nm") * wo
     p_wheel = col("wheel_force_n") * v
-    aux = {name: e(col(f"{name}_power_w")) for name in AUXILIARIES_ORDER}
+    aux = {name: e(col(f"{name}_power_w")) for name in (*AUXILIARIES_ORDER, *data_effects)}
     return {
         "indicated_work_j": e(col("engine_indicated_torque_nm") * w),
         "friction_work_j": e(col("engine_friction_torque_nm") * w),
@@ -724,7 +761,7 @@ def energy_terms(df: pl.DataFrame, dt_s: np.ndarray, effective_mass_kg: float) -
 
 
 def _summary(bus, cycle, df, dt, stats, mode, on, extrapolated, m_eff) -> SimulationSummary:
-    terms = energy_terms(df, dt, m_eff)
+    terms = energy_terms(df, dt, m_eff, tuple(e.name for e in bus.effects if e.name in on))
     fuel_g = float(np.sum(df["fuel_rate_g_per_h"].to_numpy() * dt) / 3600.0)
     fuel_l = fuel_g / bus.fuel_density_kg_per_m3
     distance = float(df["distance_m"][-1])
@@ -828,7 +865,9 @@ def simulate(bus: BusParameters, cycle: Cycle, *, mode: str = "forward",
     Further columns (energy-balance terms and more): target_speed_m_per_s, pump_torque_nm,
     engine_inertia_torque_nm, turbine_torque_nm, gearbox_output_torque_nm, rolling_force_n,
     aero_force_n, grade_force_n, fan_speed_rpm, full_load_torque_nm (ambient-corrected),
-    driver_demand_indicated_torque_nm, fuel_map_extrapolated (bool).
+    driver_demand_indicated_torque_nm, fuel_map_extrapolated (bool), and ``<name>_power_w``
+    of each data effect on (``[[effects]]`` of the bus file: on when ``effects`` is None or
+    names it; a ``cycle_channel`` effect reads the cycle's :attr:`~Cycle.channels`).
     """
     if mode not in ("forward", "backward"):
         raise BusmapError(f"mode must be 'forward' or 'backward', not {mode!r}")

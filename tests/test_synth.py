@@ -85,7 +85,7 @@ def _fault_mask(result, name, n):
 
 
 def _sender(name):
-    return next(sender for msg, sender, _ in synth.SCHEDULE if msg == name)
+    return next(sender for msg, sender in synth.SCHEDULE if msg == name)
 
 
 # ---- decoding to the truth ------------------------------------------------------------------
@@ -223,7 +223,8 @@ def test_message_rates_and_ids(clean, cfg, plans):
     ids = split_ids(frames.arbitration_id)
     t = frames.timestamp_ns / 1e9
     db = cantools.database.load_file(str(DBC))
-    for name, sender, period in synth.SCHEDULE:
+    for name, sender in synth.SCHEDULE:
+        period = cfg["periods_s"][name]
         msg = plans[name].plan
         sel = (ids.pgn == msg.pgn) & (ids.source_address == cfg[sender])
         assert (ids.priority[sel] == db.get_message_by_name(name).frame_id >> 26 & 7).all()

@@ -4,7 +4,8 @@
 The test machines' kernels have no CAN (``socket(AF_CAN)`` fails with "address family not
 supported"), so this tool boots Debian's stock kernel under qemu with a busybox initramfs
 that loads the virtio, 9p and CAN modules, mounts the host's root file system read-only
-over 9p (so the repository, its ``.venv`` and can-utils are at the same paths inside),
+over 9p (so the repository, its ``.venv`` and can-utils are at the same paths inside, also
+under ``/tmp``: the VM's ``/tmp`` is the host's with a writable tmpfs layer on top),
 brings up ``vcan0`` and ``vcan1``, and runs one shell command in the repository's folder.
 A second, writable 9p share (the *out* folder) brings results back; it is mounted inside
 the VM at the same path as on the host, and its path is in ``$VM_OUT``.
@@ -46,8 +47,13 @@ REPO = Path(__file__).resolve().parents[2]
 CACHE = REPO / ".cache" / "vm"
 
 #: Modules the guest needs; their dependencies (from each .ko's ``.modinfo``) are loaded
-#: first. virtio_pci + 9pnet_virtio + 9p: the host shares; can_raw + vcan: SocketCAN.
-MODULES = ("virtio_pci", "9pnet_virtio", "9p", "can_raw", "can_dev", "vcan")
+#: first. virtio_pci + 9pnet_virtio + 9p: the host shares; overlay: the VM's writable /tmp
+#: over the host's; can_raw + vcan: SocketCAN.
+MODULES = ("virtio_pci", "9pnet_virtio", "9p", "overlay", "can_raw", "can_dev", "vcan")
+
+#: Host folders the VM replaces with its own (``/tmp`` is the host's with the VM's writes
+#: layered on top, so it is not among them): a repository there is invisible inside.
+HIDDEN = ("/proc", "/sys", "/dev", "/run")
 
 #: Markers the guest's init prints on the console (the host strips them from the output).
 READY = "@@busmap-vm-ready@@"
@@ -76,7 +82,14 @@ mount -t devtmpfs dev /host/dev
 mkdir -p /host/dev/pts /host/dev/shm
 mount -t devpts devpts /host/dev/pts
 mount -t tmpfs shm /host/dev/shm
-mount -t tmpfs tmp /host/tmp
+# /tmp: the host's /tmp (read-only, over 9p) under a writable tmpfs layer (overlayfs), so a
+# repository or a pytest folder under the host's /tmp is seen at its path, while what the VM
+# writes to /tmp stays in the VM.
+mkdir -p /vmtmp
+mount -t tmpfs vmtmp /vmtmp
+mkdir -p /vmtmp/upper /vmtmp/work
+chmod 1777 /vmtmp/upper
+mount -t overlay overlay -o lowerdir=/host/tmp,upperdir=/vmtmp/upper,workdir=/vmtmp/work /host/tmp || { echo "busmap-vm: cannot overlay the host's /tmp: it is hidden"; mount -t tmpfs tmp /host/tmp; }
 mount -t tmpfs run /host/run
 # After /tmp: the out folder may live under the host's /tmp.
 mkdir -p "/host$VM_OUT" 2>/dev/null
@@ -161,26 +174,50 @@ def current_kernel_package() -> str:
     return found[0]
 
 
+def _complete(kdir: Path) -> bool:
+    """Whether an unpacked kernel has its image and every module of :data:`MODULES` (a
+    cache pruned for an older, shorter list has not)."""
+    if not (kdir / "boot").is_dir():
+        return False
+    try:
+        resolve_modules(kdir)
+    except VmError:
+        return False
+    return True
+
+
+def cached_kernel(cache: Path = CACHE) -> Path | None:
+    """The unpacked kernel :func:`kernel_dir` would use without the network, or None."""
+    wanted = os.environ.get("BUSMAP_VM_KERNEL")
+    if wanted:
+        return cache / wanted if _complete(cache / wanted) else None
+    have = sorted(p for p in cache.glob("linux-image-*") if _complete(p))
+    return have[-1] if have else None
+
+
 def kernel_dir(cache: Path = CACHE) -> Path:
     """An unpacked Debian kernel package in the cache, fetched on first use.
 
     ``BUSMAP_VM_KERNEL=linux-image-<ver>-amd64`` picks one; otherwise a kernel already in
-    the cache is used (no network), else the current one is downloaded.
+    the cache is used (no network), else the current one is downloaded. A cached kernel
+    that lacks a module of :data:`MODULES` is fetched again.
     """
-    wanted = os.environ.get("BUSMAP_VM_KERNEL")
-    if not wanted:
-        have = sorted(p for p in cache.glob("linux-image-*") if (p / "boot").is_dir())
-        if have:
-            return have[-1]
-        wanted = current_kernel_package()
+    have = cached_kernel(cache)
+    if have is not None:
+        return have
+    wanted = os.environ.get("BUSMAP_VM_KERNEL") or current_kernel_package()
     target = cache / wanted
-    if (target / "boot").is_dir():
-        return target
+    if target.exists():
+        print(f"busmap-vm: {target} lacks modules the VM now loads: fetching it again", file=sys.stderr)
+        shutil.rmtree(target)
     cache.mkdir(parents=True, exist_ok=True)
     print(f"busmap-vm: downloading {wanted} (apt-get download) into {cache}", file=sys.stderr)
     for old in cache.glob(f"{wanted}_*.deb"):
         old.unlink()
-    _run(["apt-get", "download", wanted], cwd=cache)
+    try:
+        _run(["apt-get", "download", wanted], cwd=cache)
+    except VmError as exc:
+        raise VmError(f"{exc} (are the apt lists stale? `apt-get update` as root, or `make tools`)") from None
     debs = sorted(cache.glob(f"{wanted}_*.deb"))
     if not debs:
         raise VmError(f"apt-get download {wanted} left no .deb in {cache}")
@@ -386,13 +423,19 @@ def run(command: str, *, cwd: str | os.PathLike | None = None, out_dir: str | os
     if not given). ``echo`` streams the command's output to stdout as it comes. A run
     longer than ``timeout_s`` is killed and returns code 124.
     """
+    cwd = Path(cwd or REPO).resolve()
+    for path in {REPO, cwd}:
+        hidden = next((h for h in HIDDEN if path.is_relative_to(h)), None)
+        if hidden:
+            raise VmError(f"{path} is under {hidden}, which the VM replaces with its own: "
+                          f"clone or run from anywhere else (/tmp is fine)")
     kernel, initrd = build()
     if out_dir is None:
         (CACHE / "runs").mkdir(parents=True, exist_ok=True)
         out_dir = tempfile.mkdtemp(prefix=time.strftime("%Y%m%d-%H%M%S-"), dir=CACHE / "runs")
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    _write_command(out, command, Path(cwd or REPO).resolve(), env or {})
+    _write_command(out, command, cwd, env or {})
     start = time.monotonic()
     proc = subprocess.Popen(qemu_command(kernel, initrd, out), stdin=subprocess.DEVNULL,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)

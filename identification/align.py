@@ -1,0 +1,534 @@
+"""align: the decoded J1939 tables on one time base, with the derived channels.
+
+Reads the folder ``busmap decode`` wrote (one parquet table per message, columns
+``timestamp_s``, ``source_address`` and the DBC signals in physical units) and returns one
+table with a row every ``dt_s`` from the first to the last EEC1 frame of the engine
+(docs/identification.md, "aligned.parquet"). Every message is taken from the one source
+address that really sends it (:func:`choose_source`); continuous signals are interpolated
+linearly, states held; across a gap longer than ``max_gap_s`` a signal is null.
+
+Derived channels follow SAE J1939-71: SPN 513 (EEC1 actual engine torque) is the indicated
+torque in % of SPN 544 (EC1 reference engine torque); SPN 514 (EEC3 nominal friction torque)
+is the engine's friction plus the auxiliaries the ECU knows of; SPN 2978 (EEC3 estimated
+engine parasitic losses) is those auxiliaries alone.
+
+The LFE fuel rate (SPN 183) lags the engine's fuelling (the ECU filters its injection
+estimate); :func:`estimate_fuel_lag` identifies a first-order-plus-dead-time response and
+``fuel_rate_g_per_h`` is the raw rate advanced by its mean delay.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from acquisition.errors import InputError
+
+#: Messages whose absence costs something, and what.
+NEEDED = {
+    "EEC1": "engine speed and indicated torque (SPN 190, 513): no time base, no engine channels",
+    "EEC3": "friction and parasitic torque (SPN 514, 2978): no brake, map or friction torque",
+    "EC1": "reference torque (SPN 544) from the bus: torques use pipeline.toml's fallback",
+    "LFE": "fuel rate (SPN 183): no fuel channels, no fuel-signal delay",
+    "ETC1": "input/output shaft speeds (SPN 161, 191): no converter speed ratio, gearbox ratio",
+    "CCVS": "vehicle speed (SPN 84): no vehicle speed or acceleration",
+}
+
+#: What align cannot derive without these messages (besides their own columns).
+LOST = {"EEC3": "engine brake, map and friction torque (SPN 514, 2978)",
+        "ETC1": "converter speed ratio and gearbox ratio (SPN 161, 191)",
+        "CCVS": "vehicle speed and acceleration (SPN 84)"}
+
+#: (column, message, DBC signal, scale, kind): kind "lin" = interpolated, "hold" = held state.
+CHANNELS = [
+    ("engine_speed_rpm", "EEC1", "engine_speed_rpm", 1.0, "lin"),
+    ("actual_torque_pct", "EEC1", "actual_engine_torque_pct", 1.0, "lin"),
+    ("engine_torque_mode", "EEC1", "engine_torque_mode", 1.0, "hold"),
+    ("friction_torque_pct", "EEC3", "nominal_friction_torque_pct", 1.0, "lin"),
+    ("parasitic_loss_pct", "EEC3", "est_parasitic_loss_pct", 1.0, "lin"),
+    ("fuel_rate_l_per_h", "LFE", "fuel_rate_l_per_h", 1.0, "lin"),
+    ("input_shaft_speed_rpm", "ETC1", "input_shaft_speed_rpm", 1.0, "lin"),
+    ("output_shaft_speed_rpm", "ETC1", "output_shaft_speed_rpm", 1.0, "lin"),
+    ("lockup_engaged", "ETC1", "converter_lockup_engaged", 1.0, "hold"),
+    ("shift_in_process", "ETC1", "shift_in_process", 1.0, "hold"),
+    ("driveline_engaged", "ETC1", "driveline_engaged", 1.0, "hold"),
+    ("current_gear", "ETC2", "current_gear", 1.0, "hold"),
+    ("selected_gear", "ETC2", "selected_gear", 1.0, "hold"),
+    ("vehicle_speed_m_per_s", "CCVS", "wheel_based_speed_km_per_h", 1 / 3.6, "lin"),
+    ("brake_switch", "CCVS", "brake_switch", 1.0, "hold"),
+    ("accelerator_pedal_pct", "EEC2", "accelerator_pedal_pct", 1.0, "lin"),
+    ("brake_pedal_pct", "EBC1", "brake_pedal_position_pct", 1.0, "lin"),
+    ("coolant_temp_degc", "ET1", "coolant_temp_degc", 1.0, "lin"),
+    ("ambient_air_temp_degc", "AMB", "ambient_air_temp_degc", 1.0, "lin"),
+    ("barometric_pressure_kpa", "AMB", "barometric_pressure_kpa", 1.0, "lin"),
+    ("fan_speed_rpm", "FD", "fan_speed_rpm", 1.0, "lin"),
+    ("fan_drive_state", "FD", "fan_drive_state", 1.0, "hold"),
+    ("latitude_deg", "VP", "latitude_deg", 1.0, "lin"),
+    ("longitude_deg", "VP", "longitude_deg", 1.0, "lin"),
+    ("altitude_m", "VDS", "altitude_m", 1.0, "lin"),
+    ("pitch_deg", "VDS", "pitch_deg", 1.0, "lin"),
+    ("navigation_speed_m_per_s", "VDS", "navigation_speed_km_per_h", 1 / 3.6, "lin"),
+]
+
+#: Signals whose lone spikes are rejected (continuous signals of fast messages).
+DESPIKED = ("EEC1", "ETC1", "LFE", "CCVS")
+
+#: Column order of aligned.parquet (docs/identification.md).
+COLUMNS = [
+    "time_s", "engine_speed_rpm", "actual_torque_pct", "friction_torque_pct",
+    "parasitic_loss_pct", "reference_torque_nm", "engine_indicated_torque_nm",
+    "engine_brake_torque_nm", "engine_parasitic_torque_nm", "engine_map_torque_nm",
+    "engine_friction_torque_nm", "engine_power_kw", "fuel_rate_raw_g_per_h",
+    "fuel_rate_g_per_h", "input_shaft_speed_rpm", "output_shaft_speed_rpm",
+    "converter_speed_ratio", "gearbox_ratio", "current_gear", "selected_gear",
+    "lockup_engaged", "shift_in_process", "driveline_engaged", "vehicle_speed_m_per_s",
+    "acceleration_m_per_s2", "accelerator_pedal_pct", "brake_pedal_pct", "brake_switch",
+    "engine_torque_mode", "coolant_temp_degc", "ambient_air_temp_degc",
+    "barometric_pressure_kpa", "fan_speed_rpm", "fan_drive_state", "vehicle_mass_kg",
+    "latitude_deg", "longitude_deg", "altitude_m", "pitch_deg", "navigation_speed_m_per_s",
+]
+
+
+# ---- reading the decoded folder -------------------------------------------------------------
+def read_decoded(folder: str | Path, messages) -> dict[str, pl.DataFrame]:
+    """The decoded tables of ``messages`` that exist in ``folder`` (absent ones left out)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError("not a folder of decoded tables (busmap decode REC -o DIR)", path=folder)
+    tables = {}
+    for name in messages:
+        path = folder / f"{name}.parquet"
+        if path.is_file():
+            try:
+                tables[name] = pl.read_parquet(path)
+            except Exception as err:  # a truncated or foreign file: say which
+                raise InputError(f"not a readable parquet table: {err}", path=path) from None
+            if "timestamp_s" not in tables[name].columns:
+                raise InputError("no timestamp_s column: not a busmap decode table", path=path)
+    return tables
+
+
+def read_claims(folder: str | Path) -> pl.DataFrame | None:
+    """address_claims.parquet of the decoded folder (J1939-81 claims), if any."""
+    path = Path(folder) / "address_claims.parquet"
+    return pl.read_parquet(path) if path.is_file() else None
+
+
+# ---- source selection --------------------------------------------------------------------
+def choose_source(table: pl.DataFrame, signals: list[str], claims: pl.DataFrame | None,
+                  min_rate_hz: float) -> dict | None:
+    """The source address that really sends this message, and the candidates rejected.
+
+    A candidate whose signals are all null (a node that sends every SPN as 0xFF "not
+    available", J1939-71 §5.1.4), that lost its address claim (J1939-81 "cannot claim") or
+    sends slower than ``min_rate_hz`` is rejected; of the rest the one with the most valid
+    frames wins. Returns ``{source_address, frames, rate_hz, reason, rejected}`` or None
+    when no candidate is left."""
+    present = [s for s in signals if s in table.columns]
+    if table.height == 0 or not present:
+        return None
+    valid = pl.any_horizontal([pl.col(s).is_not_null() for s in present])
+    per_sa = (table.group_by("source_address")
+              .agg(pl.len().alias("frames"), valid.sum().alias("valid"),
+                   pl.col("timestamp_s").min().alias("t0"), pl.col("timestamp_s").max().alias("t1"))
+              .sort("source_address"))
+    lost = set()
+    if claims is not None and "cannot_claim" in claims.columns:
+        lost = set(claims.filter(pl.col("cannot_claim"))["source_address"].to_list())
+    candidates, rejected = [], []
+    for row in per_sa.iter_rows(named=True):
+        span = row["t1"] - row["t0"]
+        rate = (row["frames"] - 1) / span if span > 0 else None
+        entry = {"source_address": f"0x{row['source_address']:02X}", "frames": row["frames"],
+                 "valid_frames": row["valid"], "rate_hz": None if rate is None else round(rate, 3)}
+        if row["valid"] == 0:
+            rejected.append({**entry, "why": "every signal not available (all 0xFF)"})
+        elif row["source_address"] in lost:
+            rejected.append({**entry, "why": "its address claim failed (cannot claim)"})
+        elif rate is not None and rate < min_rate_hz:
+            rejected.append({**entry, "why": f"sends at {rate:.3g} Hz < min_rate_hz {min_rate_hz}"})
+        else:
+            candidates.append((row["valid"], row["source_address"], entry))
+    if not candidates:
+        return {"source_address": None, "rejected": rejected,
+                "reason": "no plausible sender"}
+    candidates.sort(key=lambda c: (-c[0], c[1]))
+    best = candidates[0]
+    for _, _, entry in candidates[1:]:
+        rejected.append({**entry, "why": "fewer valid frames than the chosen sender"})
+    reason = f"most valid frames ({best[0]})"
+    if claims is not None and best[1] in set(claims["source_address"].to_list()):
+        reason += ", address claimed"
+    return {**best[2], "source_address_int": best[1], "reason": reason, "rejected": rejected}
+
+
+# ---- resampling --------------------------------------------------------------------------
+def despike(t: np.ndarray, x: np.ndarray, fraction: float) -> tuple[np.ndarray, int]:
+    """Lone spikes set to NaN: a sample further than ``fraction`` × the signal's p1–p99 range
+    from both neighbours, on the same side, while the neighbours agree within half that.
+    A physical signal sampled at tens of Hz does not leave and come back in one frame; a
+    corrupted frame (bit error passed by CRC, ECU glitch) does. Returns (x, spikes)."""
+    ok = np.isfinite(x)
+    if ok.sum() < 3 or fraction <= 0:
+        return x, 0
+    xv = x[ok]
+    lo, hi = np.percentile(xv, [1, 99])
+    d = fraction * (hi - lo)
+    if d <= 0:
+        return x, 0
+    a, b, c = xv[:-2], xv[1:-1], xv[2:]
+    up = (b - a > d) & (b - c > d)
+    down = (a - b > d) & (c - b > d)
+    spike = (up | down) & (np.abs(a - c) < d / 2)
+    idx = np.flatnonzero(ok)[1:-1][spike]
+    out = x.copy()
+    out[idx] = np.nan
+    return out, int(spike.sum())
+
+
+def resample_linear(t: np.ndarray, x: np.ndarray, grid: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """x(t) interpolated linearly at ``grid``; NaN outside the samples and where the
+    neighbouring valid samples are more than ``max_gap_s`` apart."""
+    ok = np.isfinite(x)
+    t, x = t[ok], x[ok]
+    out = np.full(len(grid), np.nan)
+    if len(t) == 0:
+        return out
+    i = np.searchsorted(t, grid, side="right")
+    inside = (i > 0) & ((i < len(t)) | (grid == t[-1]))
+    j = np.clip(i, 1, len(t) - 1)
+    gap = t[j] - t[j - 1]
+    exact = (i > 0) & (grid == t[np.clip(i - 1, 0, len(t) - 1)])
+    keep = inside & ((gap <= max_gap_s) | exact)
+    out[keep] = np.interp(grid[keep], t, x)
+    return out
+
+
+def resample_hold(t: np.ndarray, x: np.ndarray, grid: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """The last valid value at or before each ``grid`` time, NaN when older than ``max_gap_s``
+    (a state is held until the next frame says otherwise)."""
+    ok = np.isfinite(x)
+    t, x = t[ok], x[ok]
+    out = np.full(len(grid), np.nan)
+    if len(t) == 0:
+        return out
+    i = np.searchsorted(t, grid, side="right") - 1
+    keep = (i >= 0) & (grid - t[np.clip(i, 0, None)] <= max_gap_s)
+    out[keep] = x[i[keep]]
+    return out
+
+
+def _series(table: pl.DataFrame, signal: str) -> tuple[np.ndarray, np.ndarray]:
+    t = table["timestamp_s"].to_numpy()
+    x = table[signal].cast(pl.Float64).fill_null(np.nan).to_numpy()
+    order = np.argsort(t, kind="stable")
+    return t[order], x[order]
+
+
+def vehicle_mass(table: pl.DataFrame, grid: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """VW (PGN 65258): the sum over axles (SPN 928 location) of each one's latest weight
+    (SPN 582), kg; NaN until every axle has been heard, or when one is older than max_gap_s."""
+    if "axle_location" not in table.columns or "axle_weight_kg" not in table.columns:
+        return np.full(len(grid), np.nan)
+    total = np.zeros(len(grid))
+    axles = table.filter(pl.col("axle_location").is_not_null())["axle_location"].unique().to_list()
+    if not axles:
+        return np.full(len(grid), np.nan)
+    for axle in axles:
+        t, x = _series(table.filter(pl.col("axle_location") == axle), "axle_weight_kg")
+        total += resample_hold(t, x, grid, max_gap_s)
+    return total
+
+
+# ---- fuel-signal delay -------------------------------------------------------------------
+@dataclass
+class FuelLag:
+    """First-order-plus-dead-time response of the LFE fuel rate to the engine's fuelling.
+
+    The fuelling is not measured; a static quadratic of indicated power P = T_ind·ω and
+    speed ω stands for it (Willans line with curvature: fuel ≈ a + b·P + c·P² + d·ω + e·ω²,
+    Heywood, *Internal Combustion Engine Fundamentals*, 2nd ed., §15.6). The response
+    H(f) = exp(−i2πfθ) / (1 + i2πfτ) (dead time θ, time constant τ) is fitted by output
+    error (Ljung, *System Identification*, 2nd ed., §7): for each τ on a grid the lagged
+    proxy is cross-correlated with the fuel rate (FFT), the best θ is the correlation peak
+    (refined by a parabola through its neighbours), and the (θ, τ) with the highest
+    normalised correlation wins; then the quadratic is refitted on the lagged, delayed
+    features and the search repeated once. ``delay_s_`` = θ + τ is the mean delay of the
+    response (its impulse response's centroid)."""
+
+    step_s: float
+    max_s: float
+    tau_step_s: float
+    dead_time_s_: float = field(default=math.nan, init=False)
+    time_constant_s_: float = field(default=math.nan, init=False)
+    delay_s_: float = field(default=math.nan, init=False)
+    correlation_: float = field(default=math.nan, init=False)
+    samples_: int = field(default=0, init=False)
+
+    def fit(self, t_engine, speed_rpm, indicated_nm, t_fuel, fuel) -> "FuelLag":
+        t0, t1 = t_engine[0], min(t_engine[-1], t_fuel[-1])
+        grid = np.arange(t0, t1, self.step_s)
+        w = resample_linear(t_engine, speed_rpm, grid, 1.0) * 2 * math.pi / 60 / 100.0
+        p = resample_linear(t_engine, indicated_nm, grid, 1.0) * w / 10.0
+        y = resample_linear(t_fuel, fuel, grid, 1.0)
+        feats = np.stack([p, p * p, w, w * w])
+        ok = np.isfinite(feats).all(axis=0) & np.isfinite(y)
+        # edges: the response reaches max_s back, and the shift wraps round the FFT
+        margin = int(math.ceil(2 * self.max_s / self.step_s)) + 1
+        ok[:margin] = False
+        ok[-margin:] = False
+        if ok.sum() < 200:
+            return self
+        feats = np.where(np.isfinite(feats), feats, np.nanmean(feats, axis=1, keepdims=True))
+        X = np.vstack([np.ones(len(grid)), feats])
+        beta = np.linalg.lstsq(X[:, ok].T, y[ok], rcond=None)[0]
+        theta = tau = 0.0
+        for _ in range(2):
+            theta, tau, r = self._search(X.T @ beta, y, ok)
+            lagged = np.stack([self._respond(f, theta, tau) for f in feats])
+            Xl = np.vstack([np.ones(len(grid)), lagged])
+            beta = np.linalg.lstsq(Xl[:, ok].T, y[ok], rcond=None)[0]
+        self.dead_time_s_, self.time_constant_s_ = float(theta), float(tau)
+        self.delay_s_ = float(theta + tau)
+        self.correlation_ = float(r)
+        self.samples_ = int(ok.sum())
+        return self
+
+    def _spectrum(self, n: int):
+        size = 1 << int(math.ceil(math.log2(2 * n)))
+        return size, np.fft.rfftfreq(size, self.step_s)
+
+    def _respond(self, u: np.ndarray, theta: float, tau: float) -> np.ndarray:
+        """u through exp(−sθ)/(1 + sτ), mean removed before and restored after."""
+        size, f = self._spectrum(len(u))
+        m = u.mean()
+        U = np.fft.rfft(u - m, size)
+        s = 2j * np.pi * f
+        return np.fft.irfft(U * np.exp(-s * theta) / (1 + s * tau), size)[:len(u)] + m
+
+    def _search(self, u: np.ndarray, y: np.ndarray, ok: np.ndarray) -> tuple[float, float, float]:
+        size, f = self._spectrum(len(u))
+        s = 2j * np.pi * f
+        yc = np.where(ok, y - y[ok].mean(), 0.0)
+        Y = np.fft.rfft(yc, size)
+        U = np.fft.rfft(u - u.mean(), size)
+        lags = int(round(self.max_s / self.step_s))
+        syy = float((yc ** 2).sum())
+        best = (-math.inf, 0.0, 0.0)
+        for tau in np.arange(0.0, self.max_s + 1e-9, self.tau_step_s):
+            Ul = U / (1 + s * tau)
+            ul = np.fft.irfft(Ul, size)[:len(u)]
+            var = float(((ul[ok] - ul[ok].mean()) ** 2).sum())
+            # c[k] = sum_t y(t) u(t - k): the proxy k steps earlier
+            c = np.fft.irfft(Y * np.conj(Ul), size)[:lags + 1]
+            k = int(np.argmax(c))
+            r = c[k] / math.sqrt(var * syy) if var > 0 and syy > 0 else -math.inf
+            if r > best[0]:
+                frac = 0.0
+                if 0 < k < lags:
+                    den = c[k - 1] - 2 * c[k] + c[k + 1]
+                    frac = 0.5 * (c[k - 1] - c[k + 1]) / den if den < 0 else 0.0
+                best = (r, (k + frac) * self.step_s, float(tau))
+        return best[1], best[2], best[0]
+
+
+# ---- the stage ---------------------------------------------------------------------------
+@dataclass
+class Aligned:
+    table: pl.DataFrame
+    report: dict
+
+
+def align(folder: str | Path, cfg: dict, assumed: dict) -> Aligned:
+    """The aligned table and the ``identified``/``counts``/``not_identified`` parts of
+    aligned.json, from a decoded folder. ``cfg`` is [identification.align], ``assumed``
+    [identification.assumed] of pipeline.toml."""
+    started = time.perf_counter()
+    messages = sorted({c[1] for c in CHANNELS} | {"EC1", "VW"})
+    tables = read_decoded(folder, messages)
+    claims = read_claims(folder)
+    sources, series, missing, not_identified = {}, {}, {}, []
+    spikes, why_missing = {}, {}
+    for name in messages:
+        signals = [c[2] for c in CHANNELS if c[1] == name]
+        if name == "EC1":
+            signals = ["reference_engine_torque_nm"]
+        if name == "VW":
+            signals = ["axle_weight_kg"]
+        table = tables.get(name)
+        choice = None if table is None else choose_source(table, signals, claims, cfg["min_rate_hz"])
+        if choice is None or choice["source_address"] is None:
+            why = "no frames" if choice is None else "no plausible sender: " + "; ".join(
+                f"{r['source_address']} {r['why']}" for r in choice["rejected"])
+            missing[name] = NEEDED.get(name, "its columns are null") + f" ({why})"
+            why_missing[name] = f"{name}: {why}"
+            if choice is not None:
+                sources[name] = {k: v for k, v in choice.items() if k != "source_address_int"}
+            continue
+        sa = choice.pop("source_address_int")
+        sources[name] = choice
+        series[name] = table.filter(pl.col("source_address") == sa)
+
+    if "EEC1" in series:
+        t_eec1 = np.sort(series["EEC1"]["timestamp_s"].to_numpy())
+        t_start, t_end = float(t_eec1[0]), float(t_eec1[-1])
+    elif series:
+        longest = max(series, key=lambda m: series[m].height)
+        ts = series[longest]["timestamp_s"]
+        t_start, t_end = float(ts.min()), float(ts.max())
+        not_identified.append({"what": "engine channels and the time base of EEC1",
+                               "why": f"no EEC1 frames (PGN 61444); time base from {longest}"})
+    else:
+        raise InputError("no known J1939 message with a plausible sender in this folder",
+                         path=folder)
+    dt = cfg["dt_s"]
+    grid = t_start + dt * np.arange(int(math.floor((t_end - t_start) / dt + 1e-9)) + 1)
+    cols: dict[str, np.ndarray] = {"time_s": grid}
+    raw: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for col, msg, sig, scale, kind in CHANNELS:
+        table = series.get(msg)
+        if table is None or sig not in table.columns:
+            cols[col] = np.full(len(grid), np.nan)
+            continue
+        t, x = _series(table, sig)
+        if kind == "lin" and msg in DESPIKED:
+            x, k = despike(t, x, cfg["spike_fraction_of_range"])
+            if k:
+                spikes[f"{msg}.{sig}"] = k
+        raw[col] = (t, x * scale)
+        resample = resample_linear if kind == "lin" else resample_hold
+        cols[col] = resample(t, x * scale, grid, cfg["max_gap_s"])
+    cols["vehicle_mass_kg"] = (vehicle_mass(series["VW"], grid, cfg["max_gap_s"])
+                               if "VW" in series else np.full(len(grid), np.nan))
+
+    ref, ec1 = reference_torque(series.get("EC1"), cfg)
+    if ref["value"] is None:
+        not_identified.append({"what": "engine torques in N m",
+                               "why": "no EC1 (PGN 65251) reference torque and no "
+                                      "fallback_reference_torque_nm in pipeline.toml"})
+    derived = derive(cols, ref["value"], cfg, assumed)
+    cols.update(derived)
+
+    fuel_lag = {"delay_s": None, "dead_time_s": None, "time_constant_s": None,
+                "method": None, "correlation": None}
+    if "fuel_rate_l_per_h" in raw and "actual_torque_pct" in raw and ref["value"]:
+        lag = FuelLag(cfg["fuel_lag_step_s"], cfg["fuel_lag_max_s"], cfg["fuel_lag_tau_step_s"])
+        t_e, n_e = raw["engine_speed_rpm"]
+        t_q, q = raw["actual_torque_pct"]
+        tq = resample_linear(t_q, q * ref["value"] / 100.0, t_e, cfg["max_gap_s"])
+        lag.fit(t_e, n_e, tq, *raw["fuel_rate_l_per_h"])
+        if math.isfinite(lag.delay_s_):
+            fuel_lag = {"delay_s": round(lag.delay_s_, 4), "dead_time_s": round(lag.dead_time_s_, 4),
+                        "time_constant_s": round(lag.time_constant_s_, 4),
+                        "method": "FOPDT least squares on a quadratic of indicated power and speed",
+                        "correlation": round(lag.correlation_, 5), "samples": lag.samples_}
+    if fuel_lag["delay_s"] is None:
+        if "LFE" in series:
+            not_identified.append({"what": "fuel-signal delay",
+                                   "why": "no EEC1 torque or reference torque to fit it against"
+                                   if "EEC1" in series else "no EEC1 frames (PGN 61444)"})
+        else:
+            not_identified.append({"what": "fuel rate and fuel-signal delay",
+                                   "why": "no LFE frames (PGN 65266)"})
+    density = assumed["fuel_density_kg_per_m3"]  # kg/m³ = g/L
+    if "fuel_rate_l_per_h" in raw:
+        t_f, f = raw["fuel_rate_l_per_h"]
+        delay = fuel_lag["delay_s"] or 0.0
+        cols["fuel_rate_raw_g_per_h"] = cols["fuel_rate_l_per_h"] * density
+        cols["fuel_rate_g_per_h"] = resample_linear(t_f, f * density, grid + delay, cfg["max_gap_s"])
+    else:
+        cols["fuel_rate_raw_g_per_h"] = np.full(len(grid), np.nan)
+        cols["fuel_rate_g_per_h"] = np.full(len(grid), np.nan)
+
+    table = _to_frame(cols)
+    for name, what in LOST.items():
+        if name in missing:
+            not_identified.append({"what": what, "why": why_missing[name]})
+    counts = {"rows": table.height, "spikes_rejected": spikes,
+              "null_rows": {c: int(table[c].null_count()) for c in COLUMNS if c != "time_s"
+                            and table[c].null_count()},
+              "frames_used": {m: series[m].height for m in series}}
+    identified = {"reference_torque_nm": ref, "ec1": ec1,
+                  "engine_inertia_kg_m2": (ec1 or {}).get("engine_moment_of_inertia_kgm2"),
+                  "fuel_lag": fuel_lag, "sources": sources, "missing_messages": missing,
+                  "time_span_s": [t_start, t_end], "dt_s": dt}
+    status = "ok"
+    if "EEC1" not in series:
+        status = "not_identified"
+    elif not_identified or missing:
+        status = "partial"
+    report = {"status": status, "identified": identified, "not_identified": not_identified,
+              "counts": counts, "elapsed_s": round(time.perf_counter() - started, 3)}
+    return Aligned(table, report)
+
+
+def reference_torque(ec1: pl.DataFrame | None, cfg: dict) -> tuple[dict, dict | None]:
+    """SPN 544 from the reassembled EC1 broadcasts (their most common value), else
+    ``fallback_reference_torque_nm`` of pipeline.toml; and EC1's engine configuration with
+    the torque-curve points (J1939-71 PGN 65251: idle, high idle, three curve points,
+    governor kick-in) in N m."""
+    if ec1 is None or ec1["reference_engine_torque_nm"].drop_nulls().len() == 0:
+        fallback = cfg["fallback_reference_torque_nm"]
+        value = float(fallback) if fallback and fallback > 0 else None
+        return {"value": value, "source": "pipeline.toml" if value else None}, None
+    mode = lambda col: ec1[col].drop_nulls().mode().sort()[0] if ec1[col].drop_nulls().len() else None
+    ref = float(mode("reference_engine_torque_nm"))
+    values = {c: (None if (v := mode(c)) is None else float(v))
+              for c in ec1.columns if c not in ("timestamp_s", "bus", "source_address")}
+    points = []
+    for k, label in ((None, "idle"), (2, "high idle"), (3, "point 3"), (4, "point 4"), (5, "point 5")):
+        prefix = "idle" if k is None else f"point{k}"
+        speed, pct = values.get(f"{prefix}_speed_rpm"), values.get(f"{prefix}_torque_pct")
+        points.append({"point": label, "speed_rpm": speed, "torque_pct": pct,
+                       "torque_nm": None if pct is None else pct / 100.0 * ref})
+    ec1_info = {**values, "torque_curve": points, "broadcasts": ec1.height}
+    return {"value": ref, "source": "EC1 SPN 544"}, ec1_info
+
+
+def derive(cols: dict[str, np.ndarray], ref_nm: float | None, cfg: dict, assumed: dict) -> dict:
+    """Derived channels (docs/identification.md): torques in N m from the % of SPN 544,
+    power, speed ratios and acceleration. NaN where an input is."""
+    n = len(cols["time_s"])
+    ref = np.full(n, ref_nm if ref_nm else np.nan)
+    act, fric = cols["actual_torque_pct"], cols["friction_torque_pct"]
+    para = np.where(np.isfinite(fric) & ~np.isfinite(cols["parasitic_loss_pct"]), 0.0,
+                    cols["parasitic_loss_pct"])
+    out = {"reference_torque_nm": ref,
+           "engine_indicated_torque_nm": act * ref / 100.0,
+           "engine_brake_torque_nm": (act - fric) * ref / 100.0,
+           "engine_parasitic_torque_nm": para * ref / 100.0,
+           "engine_map_torque_nm": (act - fric + para) * ref / 100.0,
+           "engine_friction_torque_nm": (fric - para) * ref / 100.0}
+    omega = cols["engine_speed_rpm"] * 2 * math.pi / 60
+    out["engine_power_kw"] = out["engine_brake_torque_nm"] * omega / 1000.0
+    eng, inp, outp = cols["engine_speed_rpm"], cols["input_shaft_speed_rpm"], cols["output_shaft_speed_rpm"]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out["converter_speed_ratio"] = np.where(eng >= cfg["min_engine_speed_rpm"], inp / eng, np.nan)
+        out["gearbox_ratio"] = np.where(outp >= cfg["min_output_rpm"], inp / outp, np.nan)
+    out["acceleration_m_per_s2"] = centred_slope(cols["vehicle_speed_m_per_s"], cfg["dt_s"],
+                                                 cfg["accel_window_s"])
+    return out
+
+
+def centred_slope(x: np.ndarray, dt_s: float, window_s: float) -> np.ndarray:
+    """(x(t + W/2) − x(t − W/2)) / W: the derivative averaged over a centred window W
+    (a moving average of dx/dt; W rounded to an even number of steps, at least 2)."""
+    h = max(1, int(round(window_s / dt_s / 2)))
+    out = np.full(len(x), np.nan)
+    if len(x) > 2 * h:
+        out[h:-h] = (x[2 * h:] - x[:-2 * h]) / (2 * h * dt_s)
+    return out
+
+
+def _to_frame(cols: dict[str, np.ndarray]) -> pl.DataFrame:
+    states = {"current_gear", "selected_gear", "lockup_engaged", "shift_in_process",
+              "driveline_engaged", "brake_switch", "engine_torque_mode", "fan_drive_state"}
+    data = {}
+    for c in COLUMNS:
+        s = pl.Series(c, cols[c], dtype=pl.Float64).fill_nan(None)
+        data[c] = s.cast(pl.Int16) if c in states else s
+    return pl.DataFrame(data)

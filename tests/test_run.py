@@ -1,0 +1,156 @@
+"""busmap run end to end: a 40-min synthetic recording to maps, bus.toml and report; the
+identified bus re-simulated on the recording's own trace; recordings lacking a message;
+the real truck log; make's settings stamps."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BUSMAP = str(ROOT / ".venv" / "bin" / "busmap")
+TRUCK = ROOT.parent / "shared" / "data" / "real" / "csu-truck-normal.log"
+
+#: Every file of a run folder (docs/identification.md).
+RUN_FILES = (
+    "decoded/summary.json", "aligned.parquet", "aligned.json", "points/bins.parquet",
+    "points/hist.parquet", "points/samples.parquet", "points/points.json",
+    "outliers/clean.parquet", "outliers/outliers.json", "torque/torque.json",
+    "fuelmap/grid.parquet", "fuelmap/cv.parquet", "fuelmap/fuelmap.json",
+    "driveline/driveline.json", "converter/converter.json", "converter/points.parquet",
+    "maps/engine.vmap", "maps/engine.vfld", "maps/converter.vtcc", "maps/fuel_map.csv",
+    "maps/bsfc_map.csv", "maps/kriging_std.csv", "maps/count.csv", "maps/extrapolated.csv",
+    "maps/maps.json", "maps/lookup.mat", "bus.toml", "report.html", "run.json")
+
+
+def busmap(*args, cwd=ROOT, check=True) -> subprocess.CompletedProcess:
+    res = subprocess.run([BUSMAP, *map(str, args)], capture_output=True, text=True, cwd=cwd,
+                         env={**os.environ, "MPLBACKEND": "Agg"})
+    if check and res.returncode != 0:
+        raise AssertionError(f"busmap {' '.join(map(str, args))}: exit {res.returncode}\n"
+                             f"{res.stderr[-3000:]}")
+    return res
+
+
+@pytest.fixture(scope="session")
+def run40(tmp_path_factory):
+    """A 40-min recording whose engine controller hides no auxiliary from SPN 514 (the
+    recorded fuel is then all explained by what the bus reports), and its run folder."""
+    base = tmp_path_factory.mktemp("run40")
+    busmap("synth", "-o", base / "rec", "--minutes", 40, "--seed", 11, "--no-log",
+           "--known", "all")
+    res = busmap("run", base / "rec" / "recording.mcap", "-o", base / "out", check=False)
+    return base, res
+
+
+def test_run_writes_every_file(run40):
+    base, res = run40
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "Traceback" not in res.stderr
+    out = base / "out"
+    missing = [f for f in RUN_FILES if not (out / f).is_file()]
+    assert not missing, (missing, res.stderr[-3000:])
+    run = json.loads((out / "run.json").read_text())
+    bad = {k: v["status"] for k, v in run["stages"].items() if v["status"] not in ("ok", "partial")}
+    assert not bad, bad
+    # one progress line per stage, with its time
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("[")]
+    assert len(lines) == 10 and all(ln.rstrip().split()[-1] == "s" or " s " in ln for ln in lines)
+
+
+def _recorded_fuel_g(decoded: Path) -> float:
+    """Total fuel of the recording: LFE SPN 183 (l/h) integrated over time × density."""
+    from acquisition.settings import Settings
+
+    density = Settings.load(ROOT / "pipeline.toml").get(
+        "identification.assumed.fuel_density_kg_per_m3")
+    lfe = pl.read_parquet(decoded / "LFE.parquet").drop_nulls("fuel_rate_l_per_h").sort("timestamp_s")
+    t, rate = lfe["timestamp_s"].to_numpy(), lfe["fuel_rate_l_per_h"].to_numpy()
+    return float(np.sum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t)) / 3600.0 * density)
+
+
+def test_identified_bus_burns_the_recorded_fuel(run40):
+    """`busmap simulate --bus OUT/bus.toml` on the recording's own trace: total fuel within
+    3 % of the recorded LFE total."""
+    base, res = run40
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = base / "out"
+    busmap("cycle", "--from-recording", out / "decoded", "-o", base / "trace.csv")
+    busmap("simulate", "--bus", out / "bus.toml", "--cycle", base / "trace.csv",
+           "-o", base / "sim.parquet")
+    simulated = json.loads((base / "sim.summary.json").read_text())["fuel_g"]
+    recorded = _recorded_fuel_g(out / "decoded")
+    truth = json.loads((base / "rec" / "truth.json").read_text())["totals"]["fuel_g"]
+    assert recorded == pytest.approx(truth, rel=0.02)  # the LFE integral is the recording's fuel
+    assert simulated == pytest.approx(recorded, rel=0.03), (simulated, recorded)
+
+
+@pytest.fixture(scope="session")
+def synth10(tmp_path_factory):
+    return tmp_path_factory.mktemp("omit")
+
+
+@pytest.mark.parametrize("message, needs", [
+    ("LFE", ("fuelmap",)), ("EC1", ("torque",)), ("ETC1", ("converter", "driveline")),
+    ("CCVS", ("driveline",))])
+def test_a_missing_message_is_said_and_the_rest_runs(synth10, message, needs):
+    rec, out = synth10 / f"rec_{message}", synth10 / f"out_{message}"
+    busmap("synth", "-o", rec, "--minutes", 10, "--seed", 3, "--no-log", "--omit", message)
+    res = busmap("run", rec / "recording.mcap", "-o", out, check=False)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "Traceback" not in res.stderr + res.stdout
+    run = json.loads((out / "run.json").read_text())
+    assert run["stages"]["decode"]["status"] == "ok"
+    assert run["stages"]["align"]["status"] in ("ok", "partial")
+    said = [m for m in run["not_identified"] if message in str(m["why"])]
+    assert said, run["not_identified"]
+    assert {m["stage"] for m in said} & set(needs + ("align",)), said
+    errors = {k: v.get("not_identified") for k, v in run["stages"].items()
+              if v["status"] in ("error", "not_run")}
+    assert not errors, errors
+    assert (out / "report.html").is_file()
+    assert message in (out / "report.html").read_text()
+
+
+@pytest.mark.skipif(not TRUCK.is_file(), reason=f"the real truck log is not here ({TRUCK})")
+def test_real_truck_log_runs_through(tmp_path):
+    res = busmap("run", TRUCK, "-o", tmp_path / "truck", check=False)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "Traceback" not in res.stderr + res.stdout
+    run = json.loads((tmp_path / "truck" / "run.json").read_text())
+    assert run["stages"]["decode"]["status"] == "ok"
+    assert run["not_identified"], "a truck log without LFE/ETC1 must say what it cannot identify"
+    assert all(m["why"] for m in run["not_identified"])
+    page = (tmp_path / "truck" / "report.html").read_text()
+    assert "What could not be identified" in page
+
+
+def test_run_on_a_missing_recording_is_one_line(tmp_path):
+    res = busmap("run", tmp_path / "nope.mcap", "-o", tmp_path / "out", check=False)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines()[-1].startswith("busmap: error:")
+    assert "nope.mcap" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_settings_stamp_changes_only_with_its_sections(tmp_path):
+    import copy
+
+    from acquisition.settings import Settings
+    from identification.run import write_stamp
+
+    settings = Settings.load(ROOT / "pipeline.toml")
+    stamp = tmp_path / "maps.json"
+    assert write_stamp(settings, "maps", stamp)
+    first = stamp.stat().st_mtime_ns
+    assert not write_stamp(settings, "maps", stamp) and stamp.stat().st_mtime_ns == first
+    other = copy.deepcopy(settings.data)
+    other["identification"]["fuelmap"]["seed"] = 12345  # not a setting maps reads
+    assert not write_stamp(Settings(other, settings.path), "maps", stamp)
+    other["identification"]["maps"]["lookup_torque_points"] = 7
+    assert write_stamp(Settings(other, settings.path), "maps", stamp)
+    assert json.loads(stamp.read_text())["identification.maps"]["lookup_torque_points"] == 7
