@@ -163,3 +163,66 @@ def tile_from_function(lat0_deg: int, lon0_deg: int, elevation_fn, *, arcsec: in
             raise ValueError("elevation outside the int16 range of SRTM")
         out[r:r + rows_per_block] = z
     return SrtmTile(lat0_deg, lon0_deg, out)
+
+
+class Dem:
+    """A digital elevation model made of the SRTM tiles in one folder (``--dem DIR``).
+
+    Tiles are found by name (``N44E020.hgt``, ``N44E020.hgt.zip``, ``N44E020.SRTMGL1.hgt.zip``,
+    in any case), read on first use and kept; 1 and 3 arc-second tiles may be mixed. A
+    lookup picks each point's tile by its south-west corner (:func:`tile_name`), so a
+    route that crosses a tile edge reads both tiles; a point on a shared edge is read from
+    the tile whose interior it borders, which gives the same value (edge samples overlap).
+    A point whose tile is not in the folder is an :class:`InputError` naming that tile;
+    a void gives NaN (``elevation_at`` returns them, callers count them).
+    """
+
+    def __init__(self, folder: str | PathLike) -> None:
+        self.folder = Path(folder)
+        if not self.folder.is_dir():
+            raise InputError("no such folder of SRTM tiles (--dem)", path=self.folder)
+        self.files: dict[tuple[int, int], Path] = {}
+        for path in sorted(self.folder.iterdir()):
+            if _NAME.match(path.name) and path.is_file():
+                # an unzipped tile beside its zip is the same tile: the first one sorted wins
+                self.files.setdefault(parse_tile_name(path.name), path)
+        self._tiles: dict[tuple[int, int], SrtmTile] = {}
+
+    def tile(self, lat0_deg: int, lon0_deg: int) -> SrtmTile:
+        """The tile with this south-west corner (read once)."""
+        key = (int(lat0_deg), int(lon0_deg))
+        if key not in self._tiles:
+            if key not in self.files:
+                need = tile_name(key[0] + 0.5, key[1] + 0.5)
+                have = ", ".join(p.name for p in self.files.values()) or "no tiles"
+                raise InputError(f"the route needs SRTM tile {need} (or {need}.zip), which is "
+                                 f"not in this folder (it has {have})", path=self.folder)
+            self._tiles[key] = read_hgt(self.files[key])
+        return self._tiles[key]
+
+    def tiles_needed(self, lat_deg, lon_deg) -> list[str]:
+        """Names of the tiles the finite points fall in."""
+        lat, lon = _finite_points(lat_deg, lon_deg)
+        keys = sorted(set(zip(np.floor(lat).astype(int).tolist(), np.floor(lon).astype(int).tolist())))
+        return [tile_name(a + 0.5, b + 0.5) for a, b in keys]
+
+    def elevation_at(self, lat_deg, lon_deg) -> np.ndarray:
+        """Bilinear elevation, m, at each point; NaN where a position is NaN or next to a void."""
+        lat = np.asarray(lat_deg, dtype=float)
+        lon = np.asarray(lon_deg, dtype=float)
+        out = np.full(np.broadcast(lat, lon).shape, np.nan)
+        lat, lon = np.broadcast_arrays(lat, lon)
+        ok = np.isfinite(lat) & np.isfinite(lon)
+        klat = np.floor(np.where(ok, lat, 0)).astype(int)
+        klon = np.floor(np.where(ok, lon, 0)).astype(int)
+        for a, b in sorted(set(zip(klat[ok].tolist(), klon[ok].tolist()))):
+            sel = ok & (klat == a) & (klon == b)
+            out[sel] = self.tile(a, b).elevation_at(lat[sel], lon[sel])
+        return out
+
+
+def _finite_points(lat_deg, lon_deg) -> tuple[np.ndarray, np.ndarray]:
+    lat, lon = np.broadcast_arrays(np.asarray(lat_deg, float), np.asarray(lon_deg, float))
+    ok = np.isfinite(lat) & np.isfinite(lon)
+    return lat[ok], lon[ok]
+

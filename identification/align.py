@@ -167,9 +167,12 @@ def choose_source(table: pl.DataFrame, signals: list[str], claims: pl.DataFrame 
 
 
 # ---- resampling --------------------------------------------------------------------------
-def despike(t: np.ndarray, x: np.ndarray, fraction: float) -> tuple[np.ndarray, int]:
-    """Lone spikes set to NaN: a sample further than ``fraction`` × the signal's p1–p99 range
-    from both neighbours, on the same side, while the neighbours agree within half that.
+def despike(t: np.ndarray, x: np.ndarray, fraction: float, noise_factor: float = 0.0
+            ) -> tuple[np.ndarray, int]:
+    """Lone spikes set to NaN: a sample further than d from both neighbours, on the same
+    side, while the neighbours agree within d/2; d is ``fraction`` × the signal's p1–p99
+    range, and at least ``noise_factor`` × the robust spread of its successive differences
+    (1.4826 × MAD), so that a noisy signal's own jitter is never taken for spikes.
     A physical signal sampled at tens of Hz does not leave and come back in one frame; a
     corrupted frame (bit error passed by CRC, ECU glitch) does. Returns (x, spikes)."""
     ok = np.isfinite(x)
@@ -177,7 +180,9 @@ def despike(t: np.ndarray, x: np.ndarray, fraction: float) -> tuple[np.ndarray, 
         return x, 0
     xv = x[ok]
     lo, hi = np.percentile(xv, [1, 99])
-    d = fraction * (hi - lo)
+    step = np.diff(xv)
+    noise = 1.4826 * np.median(np.abs(step - np.median(step)))
+    d = max(fraction * (hi - lo), noise_factor * noise)
     if d <= 0:
         return x, 0
     a, b, c = xv[:-2], xv[1:-1], xv[2:]
@@ -288,13 +293,14 @@ class FuelLag:
         beta = np.linalg.lstsq(X[:, ok].T, y[ok], rcond=None)[0]
         theta = tau = 0.0
         for _ in range(2):
-            theta, tau, r = self._search(X.T @ beta, y, ok)
+            theta, tau, _ = self._search(X.T @ beta, y, ok)
             lagged = np.stack([self._respond(f, theta, tau) for f in feats])
             Xl = np.vstack([np.ones(len(grid)), lagged])
             beta = np.linalg.lstsq(Xl[:, ok].T, y[ok], rcond=None)[0]
         self.dead_time_s_, self.time_constant_s_ = float(theta), float(tau)
         self.delay_s_ = float(theta + tau)
-        self.correlation_ = float(r)
+        pred = Xl.T @ beta
+        self.correlation_ = float(np.corrcoef(pred[ok], y[ok])[0, 1])
         self.samples_ = int(ok.sum())
         return self
 
@@ -321,8 +327,10 @@ class FuelLag:
         best = (-math.inf, 0.0, 0.0)
         for tau in np.arange(0.0, self.max_s + 1e-9, self.tau_step_s):
             Ul = U / (1 + s * tau)
-            ul = np.fft.irfft(Ul, size)[:len(u)]
-            var = float(((ul[ok] - ul[ok].mean()) ** 2).sum())
+            # energy of the lagged proxy by Parseval (one FFT less per τ; the few masked
+            # samples change it alike for every τ)
+            e = np.abs(Ul) ** 2
+            var = float((2 * e.sum() - e[0] - e[-1]) / size) * ok.mean()
             # c[k] = sum_t y(t) u(t - k): the proxy k steps earlier
             c = np.fft.irfft(Y * np.conj(Ul), size)[:lags + 1]
             k = int(np.argmax(c))
@@ -396,7 +404,7 @@ def align(folder: str | Path, cfg: dict, assumed: dict) -> Aligned:
             continue
         t, x = _series(table, sig)
         if kind == "lin" and msg in DESPIKED:
-            x, k = despike(t, x, cfg["spike_fraction_of_range"])
+            x, k = despike(t, x, cfg["spike_fraction_of_range"], cfg["spike_noise_factor"])
             if k:
                 spikes[f"{msg}.{sig}"] = k
         raw[col] = (t, x * scale)
@@ -459,7 +467,7 @@ def align(folder: str | Path, cfg: dict, assumed: dict) -> Aligned:
     status = "ok"
     if "EEC1" not in series:
         status = "not_identified"
-    elif not_identified or missing:
+    elif not_identified:
         status = "partial"
     report = {"status": status, "identified": identified, "not_identified": not_identified,
               "counts": counts, "elapsed_s": round(time.perf_counter() - started, 3)}

@@ -113,7 +113,7 @@ def signals(df: pl.DataFrame, meta: dict, driveline: dict, cfg: dict, assumed: d
     shifting = (col(df, "shift_in_process") == 1) | (
         near_change(t, driving, cfg["shift_guard_s"]) if np.isfinite(driving).any() else False)
     return {"t": t, "n_p": n_p, "n_t": n_t, "nu": n_t / n_p, "brake_nm": brake,
-            "pump_nm": brake - inertia * domega, "inertia_nm": inertia * domega,
+            "pump_nm": brake - inertia * domega, "inertia_nm": inertia * domega_p,
             "pump_instant_nm": brake_p - inertia * domega_p,
             "gear": gear, "i_g": i_g, "k_m": driveline.get("wheel_radius_over_axle_ratio_m"),
             "lock": col(df, "lockup_engaged"), "v": col(df, "vehicle_speed_m_per_s"),
@@ -187,6 +187,9 @@ def converter_points(s: dict, model: ForceBalance, cfg: dict) -> tuple[pl.DataFr
     tests = [("braking", ~s["braking"]), ("shifting", ~s["shifting"]),
              ("too_slow", s["v"] >= cfg["min_converter_speed_m_per_s"]),
              ("low_pump_torque", np.minimum(s["pump_nm"], s["pump_instant_nm"]) >= cfg["min_pump_torque_nm"]),
+             # Fast run-ups: the engine's inertia takes much of its torque, and the
+             # difference T_brake − J dω/dt is too uncertain there.
+             ("inertia_share", np.abs(s["inertia_nm"]) <= cfg["max_inertia_share"] * np.abs(s["pump_instant_nm"])),
              ("speed_ratio_range", (s["nu"] >= 0) & (s["nu"] <= cfg["max_speed_ratio"]))]
     kept = open_.copy()
     counts = {"open_in_gear": int(open_.sum())}
@@ -196,17 +199,13 @@ def converter_points(s: dict, model: ForceBalance, cfg: dict) -> tuple[pl.DataFr
     x = _regressors(s)
     t_turb = model.predict(np.nan_to_num(x), s["gear"]) * s["k_m"] / s["i_g"]
     use = kept & np.isfinite(t_turb) & np.isfinite(s["pump_nm"])
-    # μ divides by the pump torque smoothed over window_s; where the engine's inertia takes a
-    # large share of it (fast run-ups), that difference is too uncertain for μ (MP1000 keeps it).
-    mu_ok = np.abs(s["inertia_nm"]) <= cfg["max_inertia_share"] * np.abs(s["pump_nm"])
-    counts["torque_ratio_rejected_inertia_share"] = int((use & ~mu_ok).sum())
     counts["rejected_no_turbine_torque"] = int((kept & ~use).sum())
     counts["used"] = int(use.sum())
     pts = pl.DataFrame({
         "time_s": s["t"][use], "gear": s["gear"][use], "speed_ratio": s["nu"][use],
         "pump_speed_rpm": s["n_p"][use], "turbine_speed_rpm": s["n_t"][use],
         "pump_torque_nm": s["pump_nm"][use], "turbine_torque_nm": t_turb[use],
-        "torque_ratio": np.where(mu_ok[use], t_turb[use] / s["pump_nm"][use], np.nan),
+        "torque_ratio": t_turb[use] / s["pump_nm"][use],
         "mp1000_nm": s["pump_instant_nm"][use] / (s["n_p"][use] / 1000.0) ** 2})
     return pts, counts
 

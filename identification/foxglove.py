@@ -260,35 +260,42 @@ def location_fix_json(vp: pl.DataFrame, alt: pl.DataFrame | None, lat: str, lon:
 
 # ----------------------------------------------------------------------------- streaming
 class _TableStream:
-    """A table's rows in time windows, read a record batch at a time (tables are in time
-    order per sender; a late row goes into the window being built, never lost)."""
+    """A table's rows in time windows, read a record batch at a time. The buffer is kept
+    sorted by time, so a window is a slice; a row that comes late (tables are in time order
+    per bus, buses interleave by batch) goes into the window being built, never lost."""
 
-    def __init__(self, table: MessageTable, columns: list[str]) -> None:
+    def __init__(self, table: MessageTable) -> None:
         self.table = table
-        self._batches = pq.ParquetFile(table.path).iter_batches(batch_size=_READ_ROWS,
-                                                                columns=columns)
+        self._batches = pq.ParquetFile(table.path).iter_batches(batch_size=_READ_ROWS)
         self._buffer: pl.DataFrame | None = None
+        self._ts = np.empty(0)
         self.done = table.rows == 0
 
-    def take_before(self, t_hi_s: float) -> pl.DataFrame | None:
-        while not self.done and (self._buffer is None or not self._buffer.height
-                                 or self._buffer["timestamp_s"].max() < t_hi_s):
+    def _load(self, t_hi_s: float) -> None:
+        while not self.done and (not self._ts.size or self._ts[-1] < t_hi_s):
             try:
                 batch = pl.from_arrow(next(self._batches))
             except StopIteration:
                 self.done = True
-                break
-            self._buffer = batch if self._buffer is None else pl.concat([self._buffer, batch])
-        if self._buffer is None or not self._buffer.height:
+                return
+            merged = batch if self._buffer is None else pl.concat([self._buffer, batch])
+            ts = merged["timestamp_s"].to_numpy()
+            if ts.size > 1 and not np.all(ts[1:] >= ts[:-1]):
+                merged = merged.sort("timestamp_s", maintain_order=True)
+                ts = merged["timestamp_s"].to_numpy()
+            self._buffer, self._ts = merged, ts
+
+    def take_before(self, t_hi_s: float) -> pl.DataFrame | None:
+        self._load(t_hi_s)
+        k = int(np.searchsorted(self._ts, t_hi_s, side="left"))
+        if k == 0:
             return None
-        early = self._buffer["timestamp_s"] < t_hi_s
-        out, self._buffer = self._buffer.filter(early), self._buffer.filter(~early)
-        return out if out.height else None
+        out = self._buffer.slice(0, k)
+        self._buffer, self._ts = self._buffer.slice(k), self._ts[k:]
+        return out
 
     def next_time(self) -> float | None:
-        if self._buffer is not None and self._buffer.height:
-            return float(self._buffer["timestamp_s"].min())
-        return None
+        return float(self._ts[0]) if self._ts.size else None
 
 
 @dataclass
@@ -428,7 +435,7 @@ def _write(tables: list[MessageTable], stream, *, window_s: float, compression: 
             continue
         writer.add_channels(t.name, message_schema(t), t.pgn,
                             {(b, sa): topic_of[(t.name, b, sa)] for b, sa in t.senders})
-        streams.append(_TableStream(t, None))
+        streams.append(_TableStream(t))
     gps = _gps_plan(tables, writer)
     ids = {s.table.name: writer.channel_ids(s.table.name) for s in streams}
     fix_ids = writer.channel_ids("fix:" + gps["vp"].name) if gps else None

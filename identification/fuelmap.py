@@ -339,8 +339,9 @@ class FuelMapModel:
     robust_iterations, robust_c : int, float
         Bisquare IRLS of the trend.
     weight_cap : float
-        A bin weighs min(n, weight_cap) × its outlier weight in the trend fit, so that the
-        long idle never outweighs the map.
+        A bin weighs at most ``weight_cap`` (n × its outlier weight) in the trend fit and in
+        the kriging noise: the long idle must not outweigh the map, and a quantised signal's
+        median does not get more precise than its quantum however long it is averaged.
     random_state : int
 
     No defaults: the values are [identification.fuelmap] of pipeline.toml
@@ -419,8 +420,10 @@ class FuelMapModel:
                                       self.robust_c)
         isfc = fuel / p_i
         resid = isfc - self._trend_isfc(u, v)
-        # precision of a bin's ISFC: its fuel median's variance ∝ 1/n, divided by P_i²
-        precision = w * p_i ** 2
+        # precision of a bin's ISFC: its fuel median's variance ∝ 1/n, divided by P_i²; n
+        # capped as in the trend: the median of a quantised signal (LFE: 0.05 L/h) keeps an
+        # error of up to half a quantum however many samples it has
+        precision = np.minimum(w, self.weight_cap)
         ku, kv, kz, kw = u, v, resid, precision
         size = self.kriging_bin
         while len(ku) > self.max_kriging_points:

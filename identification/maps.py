@@ -212,14 +212,13 @@ def converter_curve(converter_identified: dict) -> tuple[ConverterCurve, np.ndar
 # ---- rectangular tables: CSV grids and lookup.mat -------------------------------------------
 def lookup_tables(fuel_map: FuelMap, extrapolated: np.ndarray, curve: FullLoadCurve,
                   grid: pl.DataFrame, torque_points: int) -> dict[str, np.ndarray]:
-    """NaN-free rectangular tables over the grid's speeds × an even torque axis from the
-    lowest motoring to the highest full-load torque.  Fuel by the same Delaunay-linear
-    interpolation the simulator and VECTO use (:class:`simulation.engine.FuelInterpolator`),
-    with torque clamped to full load above it and 0 g/h (fuel cut) at or below motoring;
-    kriging std, count and the extrapolated flag from the nearest grid cell."""
-    from scipy.interpolate import NearestNDInterpolator
-
-    from simulation.engine import FuelInterpolator
+    """NaN-free rectangular tables over the map's speeds × an even torque axis from the
+    lowest motoring to the highest full-load torque.  Fuel linear in torque along each
+    speed column of the map (the column's points are edges of the Delaunay triangulation
+    VECTO and the simulator interpolate on, so both give the same values there), torque
+    clamped to full load above it and 0 g/h (fuel cut) at or below motoring; kriging std,
+    count and the extrapolated flag from the nearest grid cell (range-scaled axes)."""
+    from scipy.spatial import cKDTree
 
     speeds = np.unique(fuel_map.speed_rpm)
     torques = np.linspace(curve.motoring_torque_nm.min(), curve.full_load_torque_nm.max(),
@@ -227,30 +226,36 @@ def lookup_tables(fuel_map: FuelMap, extrapolated: np.ndarray, curve: FullLoadCu
     sg, tg = np.meshgrid(speeds, torques, indexing="ij")
     top = np.interp(sg, curve.speed_rpm, curve.full_load_torque_nm)
     bottom = np.interp(sg, curve.speed_rpm, curve.motoring_torque_nm)
-    fuel = FuelInterpolator(fuel_map)(sg, np.clip(tg, bottom, top), outside="nearest")
+    fuel = np.empty(sg.shape)
+    for i, speed in enumerate(speeds):
+        col = fuel_map.speed_rpm == speed
+        t, f = fuel_map.torque_nm[col], fuel_map.fuel_g_per_h[col]
+        order = np.argsort(t)
+        fuel[i] = np.interp(np.clip(tg[i], bottom[i], top[i]), t[order], f[order])
     fuel = np.where(tg <= bottom, 0.0, np.maximum(fuel, 0.0))
     scale = np.array([np.ptp(speeds) or 1.0, np.ptp(torques) or 1.0])
-    xy = np.column_stack([grid["engine_speed_rpm"].to_numpy(), grid["torque_nm"].to_numpy()])
+    query = np.column_stack([sg.ravel(), tg.ravel()]) / scale
+    _, nearest_cell = cKDTree(np.column_stack([grid["engine_speed_rpm"].to_numpy(),
+                                               grid["torque_nm"].to_numpy()]) / scale).query(query)
+    _, nearest_point = cKDTree(np.column_stack([fuel_map.speed_rpm, fuel_map.torque_nm])
+                               / scale).query(query)
 
     def nearest(column: str, fill: float) -> np.ndarray:
         if column not in grid.columns:
             return np.full(sg.shape, fill)
         values = grid[column].cast(pl.Float64).fill_null(fill).to_numpy()
-        pick = NearestNDInterpolator(xy / scale, values)
-        return pick(np.column_stack([sg.ravel(), tg.ravel()]) / scale).reshape(sg.shape)
+        return values[nearest_cell].reshape(sg.shape)
 
-    point_flag = NearestNDInterpolator(
-        np.column_stack([fuel_map.speed_rpm, fuel_map.torque_nm]) / scale,
-        extrapolated.astype(float))(np.column_stack([sg.ravel(), tg.ravel()]) / scale)
-    flag = np.maximum(nearest("extrapolated", 1.0), point_flag.reshape(sg.shape))
+    point_flag = extrapolated[nearest_point].reshape(sg.shape)
     outside = (tg > top) | (tg < bottom)
+    flag = (nearest("extrapolated", 1.0) > 0.5) | point_flag | outside
     power_kw = sg * tg * 2 * np.pi / 60 / 1e3
     with np.errstate(divide="ignore", invalid="ignore"):
         bsfc = np.where(power_kw > 0, fuel / power_kw, np.nan)
     return {"speed_rpm": speeds, "torque_nm": torques, "fuel_g_per_h": fuel,
             "kriging_std_g_per_h": nearest("kriging_std_g_per_h", 0.0),
             "count": np.where(outside, 0, nearest("count", 0.0)),
-            "extrapolated": ((flag > 0.5) | outside).astype(np.uint8),
+            "extrapolated": flag.astype(np.uint8),
             "outside_envelope": outside, "bsfc_g_per_kwh": bsfc,
             "full_load_torque_nm": top[:, 0], "motoring_torque_nm": bottom[:, 0]}
 

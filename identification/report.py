@@ -77,10 +77,8 @@ def _decode_document(summary: dict) -> dict:
             "identified": {k: v for k, v in summary.items()
                            if isinstance(v, (int, float, str)) and not isinstance(v, bool)},
             "not_identified": [], "plots": [],
-            "counts": {k: v for k, v in summary.items() if isinstance(v, dict)
-                       and k not in ("input",)} if not messages else
-                      {"messages": len(messages)},
-            "elapsed_s": summary.get("elapsed_s")}
+            "counts": {"messages": len(messages), **(summary.get("counts") or {})},
+            "elapsed_s": summary.get("seconds")}
 
 
 def collect(out: str | Path, stages: list[str]) -> dict:
@@ -296,17 +294,16 @@ def plot_gears(out: Path, path: Path, dpi: int) -> str | None:
     file = out / "aligned.parquet"
     if not file.is_file():
         return None
-    ratio = pl.read_parquet(file, columns=None)
-    if "gearbox_ratio" not in ratio.columns:
+    if "gearbox_ratio" not in pl.read_parquet_schema(file):
         return None
+    ratio = pl.read_parquet(file, columns=["gearbox_ratio"])
     values = ratio["gearbox_ratio"].cast(pl.Float64).drop_nulls().drop_nans().to_numpy()
     values = values[(values > 0.2) & (values < 10)]
     if values.size == 0:
         return None
     plt = _figure()
     fig, ax = plt.subplots(figsize=(7, 4))
-    ax.hist(values, bins=np.geomspace(0.3, 8, 200), color="tab:grey")
-    ax.set_xscale("log")
+    ax.hist(values, bins=400, color="tab:grey")
     drive = read_stage_json(out / "driveline" / "driveline.json") or {}
     for row in (drive.get("identified") or {}).get("gear_ratios") or []:
         if isinstance(row, dict) and isinstance(row.get("ratio"), (int, float)):

@@ -310,3 +310,16 @@ def test_despike_only_lone_spikes():
     x[120:140] += 80     # a real step up and down (20 samples)
     y, n = despike(t, x, 0.15)
     assert n == 1 and np.isnan(y[50]) and np.isfinite(np.delete(y, 50)).all()
+
+
+def test_despike_leaves_a_noisy_signal_alone():
+    """A real engine's fuel rate jitters from frame to frame (the truck log: ±2 L/h at
+    10 Hz); its jitter is no spike, a frame far outside it is."""
+    rng = np.random.default_rng(2)
+    t = np.arange(3000) * 0.1
+    x = 10 + 3 * np.sin(t / 5) + rng.normal(0, 1.0, len(t))
+    y, n = despike(t, x, 0.15, 8.0)
+    assert n == 0
+    x[1000] += 30
+    y, n = despike(t, x, 0.15, 8.0)
+    assert n == 1 and np.isnan(y[1000])

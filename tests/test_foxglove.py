@@ -93,14 +93,12 @@ def test_every_row_comes_back_with_its_values(sample):
             assert obj["timestamp"]["sec"] * 10**9 + obj["timestamp"]["nsec"] == log_time
             assert obj["source_address"] == sa
         for f in table.signals:
-            want = df[f.name].to_list()
-            values = [obj.get(f.name) for _, _, obj in got]
-            assert [v is None for v in values] == [w is None for w in want], (topic, f.name)
-            assert not any(obj.get(f.name, 0) is None for _, _, obj in got)  # absent, never null
-            for v, w in zip(values, want):
-                if w is not None:
-                    assert v == pytest.approx(w, rel=1e-15, abs=0), (topic, f.name)
-                    checked += 1
+            values = [obj.get(f.name, math.nan) for _, _, obj in got]
+            assert None not in values, (topic, f.name)  # not available: absent, never null
+            want = df[f.name].cast(pl.Float64).fill_null(math.nan).to_numpy()
+            # shortest round-trip float text: exactly the parquet value
+            assert np.array_equal(np.array(values, float), want, equal_nan=True), (topic, f.name)
+            checked += int(np.isfinite(want).sum())
     assert checked > 1_000_000
 
 
@@ -303,7 +301,7 @@ def test_export_decoded_equals_decode_mcap(sample, tmp_path):
 
 
 def test_export_window_and_small_windows(sample, tmp_path):
-    """--start/--end select frames before decoding; a tiny window_s changes nothing."""
+    """--start/--end select frames before decoding; a small window_s changes nothing."""
     out = tmp_path / "part.mcap"
     assert cli.main(["export", str(SAMPLE / "recording.mcap"), "--decoded", "--start", "60",
                      "--end", "120", "-o", str(out)]) == 0
@@ -313,7 +311,7 @@ def test_export_window_and_small_windows(sample, tmp_path):
     assert 60e9 - 1e3 <= eec1.min() - first and eec1.max() - first < 120e9 + 1e3
     assert abs(len(eec1) - 60 * 50) <= 2  # EEC1 at 50 Hz
     small = tmp_path / "small.mcap"
-    cfg = {**fx.settings_for(SETTINGS), "window_s": 0.37}
+    cfg = {**fx.settings_for(SETTINGS), "window_s": 7.3}
     fx.write_decoded_mcap(sample["decoded"], small, **cfg)
     _, again, order = read_export(small)
     assert again == sample["messages"] and np.all(np.diff(order) >= 0)

@@ -63,15 +63,13 @@ def test_run_writes_every_file(run40):
     assert len(lines) == 10 and all(ln.rstrip().split()[-1] == "s" or " s " in ln for ln in lines)
 
 
-def _recorded_fuel_g(decoded: Path) -> float:
-    """Total fuel of the recording: LFE SPN 183 (l/h) integrated over time × density."""
-    from acquisition.settings import Settings
-
-    density = Settings.load(ROOT / "pipeline.toml").get(
-        "identification.assumed.fuel_density_kg_per_m3")
-    lfe = pl.read_parquet(decoded / "LFE.parquet").drop_nulls("fuel_rate_l_per_h").sort("timestamp_s")
-    t, rate = lfe["timestamp_s"].to_numpy(), lfe["fuel_rate_l_per_h"].to_numpy()
-    return float(np.sum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t)) / 3600.0 * density)
+def _recorded_fuel_g(out: Path) -> float:
+    """Total fuel of the recording: LFE SPN 183 × density as aligned.parquet holds it
+    (``fuel_rate_raw_g_per_h``, undelayed, with the fault spikes align rejected and counted)
+    summed over its time steps."""
+    aligned = pl.read_parquet(out / "aligned.parquet", columns=["time_s", "fuel_rate_raw_g_per_h"])
+    dt = float(np.median(np.diff(aligned["time_s"].to_numpy())))
+    return float(aligned["fuel_rate_raw_g_per_h"].fill_null(0.0).sum()) * dt / 3600.0
 
 
 def test_identified_bus_burns_the_recorded_fuel(run40):
@@ -84,9 +82,9 @@ def test_identified_bus_burns_the_recorded_fuel(run40):
     busmap("simulate", "--bus", out / "bus.toml", "--cycle", base / "trace.csv",
            "-o", base / "sim.parquet")
     simulated = json.loads((base / "sim.summary.json").read_text())["fuel_g"]
-    recorded = _recorded_fuel_g(out / "decoded")
+    recorded = _recorded_fuel_g(out)
     truth = json.loads((base / "rec" / "truth.json").read_text())["totals"]["fuel_g"]
-    assert recorded == pytest.approx(truth, rel=0.02)  # the LFE integral is the recording's fuel
+    assert recorded == pytest.approx(truth, rel=0.01)  # the LFE total is the recording's fuel
     assert simulated == pytest.approx(recorded, rel=0.03), (simulated, recorded)
 
 

@@ -1,0 +1,3 @@
+"""placeholder, replaced below"""
+def fuelmodel_command(sub) -> None:
+    pass
