@@ -221,6 +221,80 @@ class Dem:
         return out
 
 
+    # -- smoothed lookups ---------------------------------------------------------------
+    def samples_per_degree(self, lat_deg, lon_deg) -> int:
+        """Sample spacing of the tiles the points need (1200 or 3600 per degree); tiles of
+        mixed resolution are an error (resample them to one first)."""
+        lat, lon = _finite_points(lat_deg, lon_deg)
+        keys = set(zip(np.floor(lat).astype(int).tolist(), np.floor(lon).astype(int).tolist()))
+        sizes = {self.tile(a, b).samples - 1 for a, b in keys}
+        if len(sizes) != 1:
+            raise InputError(f"the route's tiles mix resolutions ({sorted(sizes)} samples per "
+                             "degree): give tiles of one resolution", path=self.folder)
+        return sizes.pop()
+
+    def block(self, i0: int, i1: int, j0: int, j1: int, n: int) -> np.ndarray:
+        """Samples at global indices i = lat·n (south → north) in [i0, i1), j = lon·n in
+        [j0, j1), float, NaN at voids and where no tile is in the folder."""
+        out = np.full((i1 - i0, j1 - j0), np.nan)
+        for a in range(math.floor(i0 / n), math.floor((i1 - 1) / n) + 1):
+            for b in range(math.floor(j0 / n), math.floor((j1 - 1) / n) + 1):
+                if (a, b) not in self.files:
+                    continue
+                z = self.tile(a, b).elevation_m
+                ia, ib = max(i0, a * n), min(i1, (a + 1) * n + 1)
+                ja, jb = max(j0, b * n), min(j1, (b + 1) * n + 1)
+                rows = n - (np.arange(ia, ib) - a * n)      # row 0 is the north edge
+                sub = z[np.ix_(rows, np.arange(ja, jb) - b * n)].astype(float)
+                out[ia - i0:ib - i0, ja - j0:jb - j0] = np.where(sub == VOID, np.nan, sub)
+        return out
+
+    def smoothed_elevation_at(self, lat_deg, lon_deg, noise_m: float, *,
+                              block: int = 128, margin: int = 8) -> np.ndarray:
+        """Elevation, m, from a bicubic smoothing spline of the DEM samples around the points
+        (FITPACK ``regrid``: Σ residual² ≤ s with s = samples × ``noise_m``², Dierckx,
+        "Curve and Surface Fitting with Splines", 1993, §5), NaN where the bilinear lookup
+        is NaN (voids are filled from their nearest sample for the fit only).
+
+        ``noise_m`` is the DEM's own noise: at least the 1/√12 m quantisation of SRTM's
+        whole-metre samples. Interpolating the rounded samples (bilinear or bicubic) turns
+        that rounding into a grade noise of ~0.5 % at 3″ spacing; the smoothing spline
+        removes it where the terrain is smoother than the sample spacing. The area is fitted
+        in blocks of ``block`` samples with ``margin`` samples of overlap. ``noise_m`` = 0
+        gives the plain bilinear lookup.
+        """
+        from scipy.interpolate import RectBivariateSpline
+        from scipy.ndimage import distance_transform_edt
+
+        plain = self.elevation_at(lat_deg, lon_deg)
+        if noise_m <= 0:
+            return plain
+        lat, lon = np.broadcast_arrays(np.asarray(lat_deg, float), np.asarray(lon_deg, float))
+        ok = np.isfinite(plain)
+        out = np.full(plain.shape, np.nan)
+        if not ok.any():
+            return out
+        n = self.samples_per_degree(lat[ok], lon[ok])
+        fi, fj = lat * n, lon * n
+        ki = np.floor(np.where(ok, fi, 0) / block).astype(np.int64)
+        kj = np.floor(np.where(ok, fj, 0) / block).astype(np.int64)
+        for bi, bj in sorted(set(zip(ki[ok].tolist(), kj[ok].tolist()))):
+            sel = ok & (ki == bi) & (kj == bj)
+            i0, j0 = bi * block - margin, bj * block - margin
+            z = self.block(i0, i0 + block + 2 * margin + 1, j0, j0 + block + 2 * margin + 1, n)
+            void = ~np.isfinite(z)
+            if void.all():
+                continue
+            if void.any():
+                idx = distance_transform_edt(void, return_distances=False, return_indices=True)
+                z = z[tuple(idx)]
+            ii = np.arange(z.shape[0]) + i0
+            jj = np.arange(z.shape[1]) + j0
+            spline = RectBivariateSpline(ii, jj, z, kx=3, ky=3, s=z.size * noise_m ** 2)
+            out[sel] = spline.ev(fi[sel], fj[sel])
+        return out
+
+
 def _finite_points(lat_deg, lon_deg) -> tuple[np.ndarray, np.ndarray]:
     lat, lon = np.broadcast_arrays(np.asarray(lat_deg, float), np.asarray(lon_deg, float))
     ok = np.isfinite(lat) & np.isfinite(lon)

@@ -72,14 +72,25 @@ def haversine_m(lat1, lon1, lat2, lon2) -> np.ndarray:
     return 2 * EARTH_RADIUS_M * np.arcsin(np.sqrt(np.clip(a, 0, 1)))
 
 
-def gps_path_length_m(lat_deg: np.ndarray, lon_deg: np.ndarray, moving: np.ndarray) -> float:
-    """GPS path length over the moving samples with a fix, m (stops add no noise walk)."""
+def gps_path_length_m(lat_deg: np.ndarray, lon_deg: np.ndarray, distance_m: np.ndarray,
+                      moving: np.ndarray, step_m: float) -> tuple[float, float]:
+    """(GPS path length, wheel distance), m, over the moving samples with a fix, taking one
+    fix every ``step_m`` of wheel distance: GPS noise between close fixes would add a
+    random-walk length of its own (at 5 Hz and 0.5 m noise, ~10 %), a coarse step cuts
+    corners; a few tens of metres is the usual compromise."""
     ok = np.isfinite(lat_deg) & np.isfinite(lon_deg) & moving
     idx = np.flatnonzero(ok)
     if len(idx) < 2:
-        return float("nan")
-    return float(np.nansum(haversine_m(lat_deg[idx[:-1]], lon_deg[idx[:-1]],
-                                       lat_deg[idx[1:]], lon_deg[idx[1:]])))
+        return float("nan"), float("nan")
+    mark = np.floor(distance_m[idx] / step_m)
+    idx = idx[np.concatenate([[True], np.diff(mark) > 0])]
+    if len(idx) < 2:
+        return float("nan"), float("nan")
+    gps = haversine_m(lat_deg[idx[:-1]], lon_deg[idx[:-1]], lat_deg[idx[1:]], lon_deg[idx[1:]])
+    wheel = np.diff(distance_m[idx])
+    # a pair across a stretch without a fix, or a stop, is not compared
+    keep = wheel < 3 * step_m
+    return float(gps[keep].sum()), float(wheel[keep].sum())
 
 
 # ---------------------------------------------------------------------------- NMEA
@@ -225,7 +236,7 @@ def identify(df: pl.DataFrame, cfg: dict, dem_dir: Path | None = None,
         from acquisition.srtm import Dem
 
         dem = Dem(dem_dir)
-        dem_elev = dem.elevation_at(lat, lon)
+        dem_elev = dem.smoothed_elevation_at(lat, lon, cfg["dem_noise_m"])
         counts["dem_void_or_outside"] = int((has_fix & ~np.isfinite(dem_elev)).sum())
 
     if dem is not None:
@@ -270,8 +281,9 @@ def identify(df: pl.DataFrame, cfg: dict, dem_dir: Path | None = None,
         "grade": spline.grade(0.5 * (edges[1:] + edges[:-1])),
     }).with_columns((100 * pl.col("grade")).alias("grade_pct"), pl.col(pl.Float64).fill_nan(None))
 
-    gps_path = gps_path_length_m(lat, lon, moving & (v > cfg["gps_min_speed_m_per_s"]))
-    wheel_moving = float(np.sum(np.diff(distance)[(moving & (v > cfg["gps_min_speed_m_per_s"]))[:-1]]))
+    gps_path, wheel_moving = gps_path_length_m(lat, lon, distance,
+                                               moving & (v > cfg["gps_min_speed_m_per_s"]),
+                                               cfg["gps_check_step_m"])
     identified = {
         "elevation_source": source,
         "position_source": position_source,
@@ -281,7 +293,8 @@ def identify(df: pl.DataFrame, cfg: dict, dem_dir: Path | None = None,
         "distance_check": {
             "wheel_m": wheel_moving, "gps_m": gps_path,
             "gps_over_wheel": gps_path / wheel_moving if wheel_moving > 0 else None,
-            "note": "over the samples moving faster than gps_min_speed_m_per_s"},
+            "note": "one fix every gps_check_step_m of wheel distance, moving faster than "
+                    "gps_min_speed_m_per_s"},
         "smoothing": {"method": "gcv" if lam is None else "set", "lambda": lam,
                       "intervals": int(use.sum()), "interval_m": float(np.diff(edges)[0]),
                       "residual_rms_m": spline.residual_rms_m_},

@@ -114,7 +114,30 @@ def speed_grid(df: pl.DataFrame, ec1: tuple | None, cfg: dict) -> np.ndarray:
     return np.union1d(grid, [lo, hi])
 
 
-def full_load(df: pl.DataFrame, meta: dict, cfg: dict) -> tuple[dict | None, dict, list[dict]]:
+def reference_condition_factor(df: pl.DataFrame, cfg: dict, relative_humidity: float
+                               ) -> tuple[np.ndarray, str]:
+    """Per sample the engine's full-load derating in the air it breathes, min(1, fac(T, p))
+    of ISO 1585 / Yılmazlar & Taymaz 2024 Eq. 2 (:func:`simulation.ambient.torque_correction_factor`,
+    exponents ``ambient_cp``/``ambient_ct``), from AMB SPN 171 and SPN 108 with the assumed
+    humidity (J1939 AMB sends none); 1 where AMB is missing. The ECU holds the declared curve in
+    cooler air, so only derating is undone: the curve is brought to the reference conditions."""
+    from simulation.ambient import celsius_to_kelvin, dry_air_pressure_kpa, torque_correction_factor
+
+    temp, pres = col(df, "ambient_air_temp_degc"), col(df, "barometric_pressure_kpa")
+    ok = np.isfinite(temp) & np.isfinite(pres) & (pres > 0)
+    factor = np.ones(df.height)
+    if not ok.any():
+        return factor, "no AMB (PGN 65269): full load taken as measured, not corrected to ISO 1585"
+    tk = celsius_to_kelvin(temp[ok])
+    fac = torque_correction_factor(tk, dry_air_pressure_kpa(pres[ok], tk, relative_humidity),
+                                   cp=cfg["ambient_cp"], ct=cfg["ambient_ct"])
+    factor[ok] = np.minimum(1.0, fac)
+    return factor, (f"corrected to ISO 1585 reference air (99 kPa dry, 298 K): median derating "
+                    f"{float(np.median(factor[ok])):.4f}")
+
+
+def full_load(df: pl.DataFrame, meta: dict, cfg: dict, relative_humidity: float
+              ) -> tuple[dict | None, dict, list[dict]]:
     """identified.full_load of torque.json, its counts and what could not be identified."""
     ref = (meta.get("reference_torque_nm") or {}).get("value")
     ec1 = ec1_curve(meta.get("ec1"), ref)
@@ -126,7 +149,9 @@ def full_load(df: pl.DataFrame, meta: dict, cfg: dict) -> tuple[dict | None, dic
     if why:
         return None, {}, nid + [{"what": "full-load curve", "why": why}]
     mask, counts = full_load_mask(df, cfg, ec1)
-    n, t = col(df, "engine_speed_rpm")[mask], col(df, "engine_map_torque_nm")[mask]
+    factor, ambient_note = reference_condition_factor(df, cfg, relative_humidity)
+    n = col(df, "engine_speed_rpm")[mask]
+    t = col(df, "engine_map_torque_nm")[mask] / factor[mask]
     bins = binned_quantile(n, t, cfg["bin_rpm"], cfg["full_load_quantile"],
                            cfg["min_bin_samples"])
     grid = speed_grid(df, ec1, cfg)
@@ -170,6 +195,7 @@ def full_load(df: pl.DataFrame, meta: dict, cfg: dict) -> tuple[dict | None, dic
     result = {"speed_rpm": grid.tolist(), "torque_nm": np.maximum(torque, 0.0).tolist(),
               "extrapolated": (~inside).tolist(), "supported_rpm": supported, "source": source,
               "ec1_scale": scale, "ec1_check": check, "quantile": cfg["full_load_quantile"],
+              "ambient": ambient_note,
               "bins": {"speed_rpm": bins["speed_rpm"].tolist(), "torque_nm": bins["value"].tolist(),
                        "n": bins["n"].tolist(), "iqr_nm": bins["iqr"].tolist()}}
     return result, counts, nid
@@ -287,13 +313,13 @@ def plot(df: pl.DataFrame, meta: dict, ident: dict, cfg: dict, path: Path) -> No
     plt.close(fig)
 
 
-def run_stage(aligned: Path, out: Path, cfg: dict) -> dict:
+def run_stage(aligned: Path, out: Path, cfg: dict, assumed: dict) -> dict:
     """Read aligned.parquet (+ aligned.json), identify, write torque.json and the plot."""
     started = time.monotonic()
     df, meta = read_aligned(aligned)
     out.mkdir(parents=True, exist_ok=True)
     ident: dict = {}
-    fl, c_fl, nid = full_load(df, meta, cfg)
+    fl, c_fl, nid = full_load(df, meta, cfg, assumed["relative_humidity"])
     ident["full_load"] = fl
     ref = (meta.get("reference_torque_nm") or {}).get("value")
     grid = np.array(fl["speed_rpm"]) if fl else speed_grid(df, ec1_curve(meta.get("ec1"), ref), cfg)

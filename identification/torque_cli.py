@@ -23,7 +23,8 @@ def run(args) -> int:
     from identification.torque import run_stage
 
     settings = Settings.load(args.config)
-    doc = run_stage(args.aligned, args.output, settings.section("identification.torque"))
+    doc = run_stage(args.aligned, args.output, settings.section("identification.torque"),
+                    settings.section("identification.assumed"))
     if not args.quiet:
         print(summary(doc))
     return 0

@@ -228,7 +228,6 @@ def test_every_message_matches_its_schema_and_foxglove_can_read_the_schemas(samp
     for topic, ch in sample["info"]["channels"].items():
         assert _foxglove_parsable(ch["schema"]) == [], topic
         assert all(_valid(obj, ch["schema"]) for _, _, obj in sample["messages"][topic]), topic
-        props = ch["schema"]["properties"]
         if ch["name"] != fx.LOCATION_FIX:
             assert ch["name"] == fx.SCHEMA_PREFIX + ch["metadata"]["message"]
     eec1 = sample["info"]["channels"]["/j1939/EEC1"]["schema"]["properties"]
