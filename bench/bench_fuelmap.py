@@ -14,7 +14,7 @@
   stage (fit, k-fold CV, grid, plots, files).  Goal: ≤ 60 s and ≤ 2 GB.
 
 Each timed case runs in a fresh process (spawn), so that its peak RSS (``ru_maxrss``) is its
-own; ``peak_rss_mb`` is the process's peak, ``rss_above_start_mb`` above the start (imports).
+own; ``peak_rss_mb`` is the process's peak RSS, imports (numpy, scipy, polars, ...) included.
 
 ``python bench/bench_fuelmap.py`` prints the result as JSON.
 """
@@ -65,8 +65,9 @@ def accuracy(case: dict, cfg: dict) -> dict:
     for mode in ("pykrige", "measurement_error"):
         model, used, _ = truth.fit_case(case, cfg, kriging=mode)
         n, t, true = truth.visited_inside_hull(case, used)
-        pred, _ = model.predict(n, t)
+        pred, std = model.predict(n, t)
         out[mode] = _round(fm.error_figures(pred, true))
+        out[mode]["share_within_3_std"] = round(float(np.mean(np.abs(pred - true) <= 3 * std)), 3)
         if mode == cfg["kriging"]:
             chosen, chosen_pred = model, pred
     for column, name in (("fuel_mean_g_per_h", "baseline_bin_means"),
@@ -96,22 +97,19 @@ def accuracy(case: dict, cfg: dict) -> dict:
 def _pykrige_global(u, v, fuel, eu, ev, model: str) -> dict:
     from pykrige.ok import OrdinaryKriging
 
-    start_mb = _rss_mb()
     t0 = time.perf_counter()
     ok = OrdinaryKriging(u, v, fuel, variogram_model=model)  # pykrige fits its variogram
     pred, _ = ok.execute("points", eu, ev)
     return {"wall_s": time.perf_counter() - t0, "pred": np.asarray(pred),
-            "peak_rss_mb": _rss_mb(), "rss_above_start_mb": _rss_mb() - start_mb,
-            "variogram": [float(x) for x in ok.variogram_model_parameters]}
+            "peak_rss_mb": _rss_mb(), "variogram": [float(x) for x in ok.variogram_model_parameters]}
 
 
 def _ours(speed, torque, fuel, en, et, curves, cfg) -> dict:
-    start_mb = _rss_mb()
     t0 = time.perf_counter()
     model = fm.FuelMapModel.from_settings(curves, cfg).fit(speed, torque, fuel)
     pred, _ = model.predict(en, et)
     return {"wall_s": time.perf_counter() - t0, "pred": pred, "peak_rss_mb": _rss_mb(),
-            "rss_above_start_mb": _rss_mb() - start_mb, "kriging_points": model.kriging_points_}
+            "kriging_points": model.kriging_points_}
 
 
 def pykrige_comparison(case: dict, cfg: dict, seed: int) -> dict:
@@ -146,12 +144,11 @@ def pykrige_comparison(case: dict, cfg: dict, seed: int) -> dict:
 
 def _stage_on_points(folder: str, config: str) -> dict:
     cfg = Settings.load(config).section("identification.fuelmap")
-    start_mb = _rss_mb()
     t0 = time.perf_counter()
     report = fm.run_stage(Path(folder) / "outliers", Path(folder) / "torque",
                           Path(folder) / "fuelmap", cfg)
     return {"wall_s": time.perf_counter() - t0, "peak_rss_mb": _rss_mb(),
-            "rss_above_start_mb": _rss_mb() - start_mb, "status": report["status"],
+            "status": report["status"],
             "kriging_points": report["counts"].get("kriging_points"),
             "cv": {k: report["identified"]["cv"][k] for k in ("median_abs_pct", "p95_abs_pct")}}
 

@@ -9,7 +9,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from acquisition.settings import Settings  # noqa: E402
-from bench import bench_decode, bench_foxglove, bench_identify, bench_logger, bench_mcap, bench_sim  # noqa: E402
+from bench import bench_decode, bench_foxglove, bench_fuelmap, bench_identify, bench_logger, bench_mcap, bench_sim  # noqa: E402
 from bench.common import save  # noqa: E402
 
 
@@ -22,6 +22,7 @@ def main() -> int:
         "logger": bench_logger.run(),
         "identify": bench_identify.run(settings.get("bench.identify_minutes"), settings.get("bench.identify_padded_frames")),
         "foxglove": bench_foxglove.run(settings.get("bench.foxglove_minutes")),
+        "fuelmap": bench_fuelmap.run(settings),
     }
     for name, result in results.items():
         path = save(name, result)

@@ -64,7 +64,7 @@ def centred_slope(x: np.ndarray, t: np.ndarray, window: int) -> np.ndarray:
 def read_driveline(folder: str | Path) -> dict:
     """``identified`` of driveline.json (a folder or the file)."""
     path = Path(folder)
-    path = path / "driveline.json" if path.is_dir() else path
+    path = path if path.suffix == ".json" else path / "driveline.json"
     if not path.is_file():
         raise InputError("no such file (run `busmap driveline` first)", path=path)
     try:

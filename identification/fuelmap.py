@@ -53,6 +53,8 @@ VERSION = 1
 #: Columns of outliers/clean.parquet this stage reads (docs/identification.md).
 BIN_COLUMNS = ("engine_speed_rpm", "torque_nm", "fuel_rate_g_per_h", "n")
 VARIOGRAM_MODELS = ("spherical", "exponential", "gaussian")
+#: Kriging predictions run in chunks of at most this many point × query pairs (32 MB a matrix).
+_CHUNK_ELEMENTS = 4_000_000
 
 
 # --------------------------------------------------------------------------- physics
@@ -479,7 +481,7 @@ class FuelMapModel:
         return {k: getattr(self, k) for k in keys}
 
     # predict ---------------------------------------------------------------
-    def predict(self, speed_rpm, torque_nm, chunk: int = 2000):
+    def predict(self, speed_rpm, torque_nm):
         """Fuel rate and kriging standard deviation, g/h; exactly 0 (and std 0) at or below
         the motoring curve, never negative."""
         n = np.asarray(speed_rpm, float).ravel()
@@ -488,7 +490,10 @@ class FuelMapModel:
         p_i = self.indicated_power_kw(n, t)
         resid = np.empty_like(u)
         var = np.empty_like(u)
-        for s in range(0, len(u), chunk):  # pykrige's vectorised backend is N × M in memory
+        # kriging is N points × M queries in memory; pykrige also inverts its N × N matrix
+        # at every call, so the chunks are as large as that memory allows
+        chunk = max(1, _CHUNK_ELEMENTS // (self.kriging_points_ + 1))
+        for s in range(0, len(u), chunk):
             z, ss = self.kriging_.execute("points", u[s:s + chunk], v[s:s + chunk])
             resid[s:s + chunk], var[s:s + chunk] = np.asarray(z), np.asarray(ss)
         isfc = self._trend_isfc(u, v) + resid
@@ -516,16 +521,22 @@ def error_figures(predicted, reference) -> dict:
             "rmse_g_per_h": float(np.sqrt(np.mean((p[ok] - r[ok]) ** 2))), "n": int(ok.sum())}
 
 
-def baseline_predict(speed_rpm, torque_nm, fuel_g_per_h, query_speed_rpm, query_torque_nm):
+def baseline_predict(speed_rpm, torque_nm, fuel_g_per_h, query_speed_rpm, query_torque_nm,
+                     max_points: int | None = None, bin_size: float = 0.01):
     """The naive map: bin values interpolated linearly on their Delaunay triangles
-    (``scipy.interpolate.griddata``, axes scaled to their ranges); NaN outside the hull."""
+    (``scipy.interpolate.griddata``, axes scaled to their ranges); NaN outside the hull.
+    More than ``max_points`` points are first averaged in bins (as the model does)."""
     from scipy.interpolate import griddata
 
     n, t = np.asarray(speed_rpm, float), np.asarray(torque_nm, float)
+    f = np.asarray(fuel_g_per_h, float)
     lo, scale = np.array([n.min(), t.min()]), np.array([np.ptp(n) or 1.0, np.ptp(t) or 1.0])
     pts = (np.column_stack([n, t]) - lo) / scale
+    while max_points is not None and len(pts) > max_points:
+        bu, bv, f, _ = bin_points(pts[:, 0], pts[:, 1], f, np.ones(len(f)), bin_size)
+        pts, bin_size = np.column_stack([bu, bv]), bin_size * 1.5
     q = (np.column_stack([np.ravel(query_speed_rpm), np.ravel(query_torque_nm)]) - lo) / scale
-    return griddata(pts, np.asarray(fuel_g_per_h, float), q, method="linear")
+    return griddata(pts, f, q, method="linear")
 
 
 def kfold_indices(n: int, k: int, seed: int) -> np.ndarray:
@@ -547,7 +558,8 @@ def cross_validate(model: FuelMapModel, speed, torque, fuel, weights, k: int, se
         m = model.refit_keeping_variogram(speed[train], torque[train], fuel[train], weights[train])
         pred[test], std[test] = m.predict(speed[test], torque[test])
         base[test] = baseline_predict(speed[train], torque[train], fuel[train],
-                                      speed[test], torque[test])
+                                      speed[test], torque[test], model.max_kriging_points,
+                                      model.kriging_bin)
     table = pl.DataFrame({"engine_speed_rpm": speed, "torque_nm": torque,
                           "fuel_rate_g_per_h": fuel, "predicted_g_per_h": pred,
                           "kriging_std_g_per_h": std, "baseline_g_per_h": base, "fold": fold})

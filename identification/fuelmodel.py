@@ -299,6 +299,14 @@ def _read_road(road: Path | None) -> pl.DataFrame | None:
     return read_road(road)
 
 
+def _rel(path: Path, out: Path) -> str:
+    """A path as the JSON names it: relative to the run folder (OUT) where it is inside."""
+    try:
+        return Path(path).resolve().relative_to(Path(out).resolve().parent).as_posix()
+    except ValueError:
+        return Path(path).name
+
+
 def calibrate(drives: list[dict], cfg: dict) -> tuple[VTCPFM, CMEM]:
     """Both models fitted on the per-second samples of one or several drives."""
     p = np.concatenate([d["power_kw"] for d in drives])
@@ -329,7 +337,7 @@ def run_stage(aligned: list[Path], out: Path, cfg: dict, assumed: dict,
         frames.append((df, rdf))
         drives.append(sec)
         sources.append(src)
-        counts[str(path)] = {"samples": df.height, "seconds": len(sec["time_s"]),
+        counts[_rel(path, out)] = {"samples": df.height, "seconds": len(sec["time_s"]),
                              "seconds_without_fuel": int((~np.isfinite(sec["fuel_g_per_s"])).sum()),
                              "seconds_without_power": int((~np.isfinite(sec["power_kw"])).sum())}
     not_identified: list[dict] = []
@@ -354,7 +362,7 @@ def run_stage(aligned: list[Path], out: Path, cfg: dict, assumed: dict,
         for name, f in estimates.items():
             s = exponential_smoothing(f, cfg["smoothing_alpha"])
             best = best_alpha(y, f)
-            rows.append({"drive": Path(aligned[i]).as_posix(), "model": name,
+            rows.append({"drive": _rel(aligned[i], out), "model": name,
                          **validation(y, s), "r2_unsmoothed": validation(y, f)["r2"],
                          "slope_unsmoothed": validation(y, f)["slope"],
                          "alpha_best": best, "r2_best_alpha":
@@ -387,7 +395,7 @@ def run_stage(aligned: list[Path], out: Path, cfg: dict, assumed: dict,
                    "a2_g_per_s_per_kw2": vt.a2_, "a2_min_g_per_s_per_kw2": vt.a2_min,
                    "a2_unconstrained_g_per_s_per_kw2": vt.a2_unconstrained_,
                    "a2_bound_active": vt.bound_active_, "n": vt.n_,
-                   "calibrated_on": [Path(p).as_posix() for p in aligned],
+                   "calibrated_on": [_rel(p, out) for p in aligned],
                    "mode": "series" if len(aligned) > 1 else "single"},
         "cmem": {"k_kj_per_rev_l": cm.k_kj_per_rev_l_, "displacement_l": cm.displacement_l,
                  "efficiency": cm.efficiency, "lhv_kj_per_g": cm.lhv_kj_per_g, "phi": cm.phi,

@@ -685,6 +685,8 @@ def _converter(out, docs, assumed, settings, missing, counts, identified):
     if not source.is_file():
         return None, None, ""
     shutil.copyfile(source, folder / "converter_assumed.vtcc")
+    identified["converter_assumed"] = {"file": "maps/converter_assumed.vtcc",
+                                       "from": _assumed("converter")}
     return (read_vtcc(folder / "converter_assumed.vtcc"), "maps/converter_assumed.vtcc",
             _assumed("converter") + " (copied into maps/)")
 

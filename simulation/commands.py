@@ -455,6 +455,17 @@ def study_command(sub) -> None:
     s.add_argument("--bus", type=Path, help="bus TOML (default: [simulation] bus)")
     s.add_argument("-o", "--output", type=Path, required=True, help="folder for JSON and PNG")
     s.set_defaults(func=run_shift_study)
+    h = kinds.add_parser("hybrid", help="ultracapacitor parallel hybrid: DP fuel bound over a "
+                                        "design sweep, and ECMS",
+                         description="Best possible fuel (dynamic programming) of a parallel "
+                                     "hybrid built on the bus, over the design sweep of "
+                                     "pipeline.toml [simulation.study.hybrid]; ECMS beside it.")
+    h.add_argument("--bus", type=Path, help="bus TOML (default: [simulation] bus)")
+    h.add_argument("--cycle", help="sort1/2/3, a trace CSV or a decoded recording folder "
+                                   "(default: [simulation.study.hybrid] cycle)")
+    h.add_argument("-o", "--output", type=Path, required=True,
+                   help="folder for sweep.csv, hybrid.json, traces and PNG")
+    h.set_defaults(func=run_hybrid_study)
 
 
 def run_shift_study(args) -> int:
@@ -477,4 +488,34 @@ def run_shift_study(args) -> int:
     print(f"\nchosen upshift speed: {chosen:g} rpm" if chosen is not None
           else "\nno upshift speed meets the acceleration rule")
     print(f"JSON -> {files['json']}\nplot -> {files['plot']}")
+    return 0
+
+
+def run_hybrid_study(args) -> int:
+    import math
+
+    from simulation.hybrid import load_motor
+    from simulation.hybrid_study import StudySettings, format_table, study, write_study
+
+    settings, cfg = _settings(args)
+    bus = _bus(args, settings, cfg)
+    hc = cfg["study"]["hybrid"]
+    st = StudySettings.from_section(hc)
+    spec = args.cycle or hc["cycle"]
+    if Path(spec).is_dir():
+        rc = cfg["recording"]
+        cycle, mass, _ = trace_from_recording(Path(spec), rc["dt_s"],
+                                              rc["max_abs_acceleration_m_per_s2"],
+                                              speed_smoothing_s=rc["speed_smoothing_s"])
+    else:
+        cycle, mass = _load_cycle(spec, st.dt_s)
+        if spec.lower().replace(" ", "").replace("_", "") in SORT_NAMES:
+            cycle = cycle.repeat(max(1, math.ceil(hc["minutes"] * 60.0 / cycle.duration_s)))
+    if mass is not None:
+        bus = bus.with_mass(mass)
+    result = study(bus, cycle, load_motor(settings.resolve(hc["motor"])), st,
+                   progress=_progress)
+    files = write_study(result, args.output)
+    print(format_table(result))
+    print("\n".join(f"{k} -> {v}" for k, v in files.items()))
     return 0

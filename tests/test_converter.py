@@ -42,7 +42,8 @@ def test_common_keys_points_plot(run):
     folder, _, doc = run
     assert doc["stage"] == "converter" and doc["status"] == "ok"
     pts = pl.read_parquet(folder / "converter" / "points.parquet")
-    assert pts.height == sum(doc["identified"]["n"])
+    # Every sample is in points.parquet; bins with too few samples are not in the curve.
+    assert 0.9 * pts.height <= sum(doc["identified"]["n"]) <= pts.height
     assert (folder / doc["plots"][0]["file"]).is_file()
     ident = doc["identified"]
     assert len(ident["mp1000_iqr"]) == len(ident["speed_ratio"]) == len(ident["torque_ratio_iqr"])

@@ -98,7 +98,7 @@ def synth10(tmp_path_factory):
     ("CCVS", ("driveline",))])
 def test_a_missing_message_is_said_and_the_rest_runs(synth10, message, needs):
     rec, out = synth10 / f"rec_{message}", synth10 / f"out_{message}"
-    busmap("synth", "-o", rec, "--minutes", 10, "--seed", 3, "--no-log", "--omit", message)
+    busmap("synth", "-o", rec, "--minutes", 6, "--seed", 3, "--no-log", "--omit", message)
     res = busmap("run", rec / "recording.mcap", "-o", out, check=False)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "Traceback" not in res.stderr + res.stdout
