@@ -5,7 +5,8 @@ Reads the folder ``busmap decode`` wrote (one parquet table per message, columns
 table with a row every ``dt_s`` from the first to the last EEC1 frame of the engine
 (docs/identification.md, "aligned.parquet"). Every message is taken from the one source
 address that really sends it (:func:`choose_source`); continuous signals are interpolated
-linearly, states held; across a gap longer than ``max_gap_s`` a signal is null.
+linearly, states held; across a gap longer than ``max_gap_s`` (or ``max_gap_periods`` of the
+message's own period, whichever is longer) a signal is null.
 
 Derived channels follow SAE J1939-71: SPN 513 (EEC1 actual engine torque) is the indicated
 torque in % of SPN 544 (EC1 reference engine torque); SPN 514 (EEC3 nominal friction torque)
@@ -227,6 +228,16 @@ def resample_hold(t: np.ndarray, x: np.ndarray, grid: np.ndarray, max_gap_s: flo
     return out
 
 
+def allowed_gap_s(t: np.ndarray, max_gap_s: float, max_gap_periods: float) -> float:
+    """The longest gap between frames across which a message's signals are still
+    interpolated or held, s: ``max_gap_periods`` of the message's own period (median frame
+    spacing, so that a 1 s message with jitter is not null half the time), at least
+    ``max_gap_s``."""
+    spacing = np.diff(np.unique(t))
+    period = float(np.median(spacing)) if len(spacing) else 0.0
+    return max(max_gap_s, max_gap_periods * period)
+
+
 def _series(table: pl.DataFrame, signal: str) -> tuple[np.ndarray, np.ndarray]:
     t = table["timestamp_s"].to_numpy()
     x = table[signal].cast(pl.Float64).fill_null(np.nan).to_numpy()
@@ -234,9 +245,11 @@ def _series(table: pl.DataFrame, signal: str) -> tuple[np.ndarray, np.ndarray]:
     return t[order], x[order]
 
 
-def vehicle_mass(table: pl.DataFrame, grid: np.ndarray, max_gap_s: float) -> np.ndarray:
+def vehicle_mass(table: pl.DataFrame, grid: np.ndarray, max_gap_s: float,
+                 max_gap_periods: float) -> np.ndarray:
     """VW (PGN 65258): the sum over axles (SPN 928 location) of each one's latest weight
-    (SPN 582), kg; NaN until every axle has been heard, or when one is older than max_gap_s."""
+    (SPN 582), kg; NaN until every axle has been heard, or when one is older than its
+    :func:`allowed_gap_s`."""
     if "axle_location" not in table.columns or "axle_weight_kg" not in table.columns:
         return np.full(len(grid), np.nan)
     total = np.zeros(len(grid))
@@ -245,7 +258,7 @@ def vehicle_mass(table: pl.DataFrame, grid: np.ndarray, max_gap_s: float) -> np.
         return np.full(len(grid), np.nan)
     for axle in axles:
         t, x = _series(table.filter(pl.col("axle_location") == axle), "axle_weight_kg")
-        total += resample_hold(t, x, grid, max_gap_s)
+        total += resample_hold(t, x, grid, allowed_gap_s(t, max_gap_s, max_gap_periods))
     return total
 
 
@@ -409,8 +422,10 @@ def align(folder: str | Path, cfg: dict, assumed: dict) -> Aligned:
                 spikes[f"{msg}.{sig}"] = k
         raw[col] = (t, x * scale)
         resample = resample_linear if kind == "lin" else resample_hold
-        cols[col] = resample(t, x * scale, grid, cfg["max_gap_s"])
-    cols["vehicle_mass_kg"] = (vehicle_mass(series["VW"], grid, cfg["max_gap_s"])
+        gap_s = allowed_gap_s(t, cfg["max_gap_s"], cfg["max_gap_periods"])
+        cols[col] = resample(t, x * scale, grid, gap_s)
+    cols["vehicle_mass_kg"] = (vehicle_mass(series["VW"], grid, cfg["max_gap_s"],
+                                            cfg["max_gap_periods"])
                                if "VW" in series else np.full(len(grid), np.nan))
 
     ref, ec1 = reference_torque(series.get("EC1"), cfg)

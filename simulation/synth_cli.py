@@ -42,6 +42,10 @@ def synth_command(sub) -> None:
                    help="what the engine controller knows of (in SPN 514/2978): 'all' (the "
                         "recording hides nothing), 'none', 'bus' (the bus file's), or a "
                         "comma-separated list of auxiliaries/effects; default [synth] known")
+    p.add_argument("--vehicle", default=None,
+                   help="vehicle id in the recording's metadata (default [synth] vehicle)")
+    p.add_argument("--start-ns", type=int, default=None, metavar="NS",
+                   help="epoch of the first frame, ns (default [synth] start_ns)")
     p.set_defaults(func=run)
 
 
@@ -79,6 +83,10 @@ def run(args) -> int:
 
     settings = Settings.load(args.config)
     cfg = synth_config(settings)
+    if args.vehicle is not None:
+        cfg["vehicle"] = args.vehicle
+    if args.start_ns is not None:
+        cfg["start_ns"] = args.start_ns
     try:
         from simulation.vehicle import simulate
     except ImportError as err:
