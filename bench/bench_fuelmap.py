@@ -45,6 +45,11 @@ MANY_POINTS = 50000
 EVAL_POINTS = 3000          # visited points the 4,000-point comparison is scored at
 
 
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
 
@@ -145,9 +150,11 @@ def pykrige_comparison(case: dict, cfg: dict, seed: int) -> dict:
 def _stage_on_points(folder: str, config: str) -> dict:
     cfg = Settings.load(config).section("identification.fuelmap")
     t0 = time.perf_counter()
+    c0 = _cpu_s()
     report = fm.run_stage(Path(folder) / "outliers", Path(folder) / "torque",
                           Path(folder) / "fuelmap", cfg)
-    return {"wall_s": time.perf_counter() - t0, "peak_rss_mb": _rss_mb(),
+    # cpu_s beside wall_s: on a shared machine the wall time includes waiting for a core
+    return {"wall_s": time.perf_counter() - t0, "cpu_s": _cpu_s() - c0, "peak_rss_mb": _rss_mb(),
             "status": report["status"],
             "kriging_points": report["counts"].get("kriging_points"),
             "cv": {k: report["identified"]["cv"][k] for k in ("median_abs_pct", "p95_abs_pct")}}

@@ -35,11 +35,12 @@ def fleet_command(sub) -> None:
 
 
 def run(args) -> int:
-    from identification.fleet import make_client, run_fleet
+    from identification.fleet import find_recordings, make_client, run_fleet
 
-    if not args.root.is_dir():
-        raise InputError("not a folder of recordings", path=args.root)
     settings = Settings.load(args.config)
+    pattern = settings.get("fleet.pattern")
+    if not find_recordings(args.root, pattern):  # before a cluster is started for nothing
+        raise InputError(f"no recording matching {pattern}", path=args.root)
     client, cluster = make_client(settings, args.scheduler, args.workers)
     try:
         report = run_fleet(args.root, args.output, client, settings,

@@ -43,6 +43,9 @@ class Form:
     power_w: Callable[..., np.ndarray]
     check: Callable[[dict], None] | None = None
     doc: str = ""
+    #: ``prepare(channels, **parameters) -> channels``: derived channels computed once over
+    #: the whole trace (a state such as a reservoir's), before the power is evaluated.
+    prepare: Callable[..., dict] | None = None
 
 
 #: The form registry, by name (see :func:`register_form`).
@@ -50,10 +53,12 @@ FORMS: dict[str, Form] = {}
 
 
 def register_form(name: str, power_w: Callable[..., np.ndarray], *, required=(), optional=(),
-                  check: Callable[[dict], None] | None = None) -> Form:
+                  check: Callable[[dict], None] | None = None,
+                  prepare: Callable[..., dict] | None = None) -> Form:
     """Add a form to :data:`FORMS` (a name already there is replaced) and return it."""
     form = Form(name, tuple(required), tuple(optional), power_w, check,
-                (power_w.__doc__ or "").strip().splitlines()[0] if power_w.__doc__ else "")
+                (power_w.__doc__ or "").strip().splitlines()[0] if power_w.__doc__ else "",
+                prepare)
     FORMS[name] = form
     return form
 
@@ -152,6 +157,194 @@ register_form("cycle_channel", cycle_channel_power_w, required=("channel",),
               optional=("speed_rpm", "power_w"), check=_check_table(("speed_rpm", "power_w")))
 
 
+# ---- forms the gap workflow fits (identification/gap_effects.py) ---------------------------
+G_M_PER_S2 = 9.80665
+
+
+def _channel(channels, name: str, like: np.ndarray) -> np.ndarray:
+    """A cycle channel broadcast to ``like``'s shape; a missing channel is an error."""
+    if channels is None or name not in channels:
+        raise BusmapError(f"the cycle has no channel {name!r} (the effect needs it)")
+    return np.broadcast_to(np.asarray(channels[name], float), np.shape(like))
+
+
+def fan_cubic_power_w(engine_speed_rpm, channels=None, *, power_w, n0_rpm, engage_channel=None,
+                      on_above=0.5, speed_channel=None) -> np.ndarray:
+    """A cooling fan by the fan affinity law P = P0 (n / n0)³ (Bleier, *Fan Handbook*, 1998),
+    n the engine speed (a fan driven at a fixed ratio) or the measured fan speed
+    (``speed_channel``, e.g. FD SPN 1639 ``fan_speed_rpm``), engaged where the channel
+    ``engage_channel`` is at or above ``on_above`` (FD SPN 1638 ``fan_drive_state`` ≥ 1, or the
+    coolant temperature ET1 SPN 110 above a switch point); always engaged without one. W."""
+    n = np.asarray(engine_speed_rpm, float)
+    speed = n if speed_channel is None else np.nan_to_num(_channel(channels, speed_channel, n))
+    on = np.ones(n.shape, bool) if engage_channel is None else \
+        np.nan_to_num(_channel(channels, engage_channel, n), nan=-np.inf) >= float(on_above)
+    power = float(power_w) * (np.maximum(speed, 0.0) / float(n0_rpm)) ** 3
+    return np.where(_running(n) & on, power, 0.0)
+
+
+def aircon_cycling_power_w(engine_speed_rpm, channels=None, *, power_w, full_power_rpm,
+                           duty_ambient_degc, duty, period_s=0.0, phase_s=0.0,
+                           ambient_channel="ambient_temp_degc", time_channel="time_s"
+                           ) -> np.ndarray:
+    """An A/C compressor whose clutch cycles: engaged for the first ``duty`` share of every
+    ``period_s`` (from ``phase_s``), the duty rising with the ambient temperature (table
+    ``duty`` over ``duty_ambient_degc``, AMB SPN 171; linear, held at the ends); power when
+    engaged ∝ compressor speed up to ``full_power_rpm`` (Yılmazlar & Taymaz 2024, §2.4).
+    ``period_s = 0``: the clutch's phase is not known, the mean power duty × P. W."""
+    n = np.asarray(engine_speed_rpm, float)
+    x, y = _table_of(duty_ambient_degc, duty, "duty")
+    amb = _channel(channels, ambient_channel, n)
+    d = np.clip(np.interp(np.nan_to_num(amb, nan=float(np.median(x))), x, y), 0.0, 1.0)
+    if float(period_s) > 0:
+        t = _channel(channels, time_channel, n)
+        share = (np.mod(t - float(phase_s), float(period_s)) / float(period_s) < d).astype(float)
+    else:
+        share = d
+    power = float(power_w) * np.clip(n / float(full_power_rpm), 0.0, 1.0) * share
+    return np.where(_running(n), power, 0.0)
+
+
+AIR_LOADED_CHANNEL = "air_compressor_loaded"
+
+
+def air_governor_loaded(time_s, engine_speed_rpm, brake_pedal_pct, *, use_bar_per_application,
+                        leak_bar_per_s, refill_bar_per_rev, band_bar) -> np.ndarray:
+    """1 where an air compressor's governor has it loaded, from the brake use (Bosch,
+    *Automotive Handbook*, 9th ed., compressed-air brakes): every rise of the brake pedal
+    (EBC1 SPN 521, %) draws ``use_bar_per_application`` × rise/100 from the reservoir, doors
+    and leaks ``leak_bar_per_s``; loaded, the compressor refills ``refill_bar_per_rev`` per
+    engine revolution; it loads when the deficit reaches ``band_bar`` (cut-out − cut-in) and
+    unloads when it is made up (hysteresis). Stepped along the trace (a state)."""
+    t = np.asarray(time_s, float)
+    n = np.nan_to_num(np.asarray(engine_speed_rpm, float))
+    b = np.nan_to_num(np.asarray(brake_pedal_pct, float)) / 100.0
+    dt = np.diff(t, prepend=t[0])
+    rise = np.maximum(np.diff(b, prepend=b[0]), 0.0)
+    draw = (rise * float(use_bar_per_application) + float(leak_bar_per_s) * dt).tolist()
+    fill = (float(refill_bar_per_rev) * n / 60.0 * dt).tolist()
+    band = float(band_bar)
+    loaded = np.zeros(t.size)
+    deficit, on = 0.0, False
+    for i in range(t.size):
+        if deficit >= band:
+            on = True
+        elif deficit <= 0.0:
+            on = False
+        deficit = max(deficit + draw[i] - (fill[i] if on else 0.0), 0.0)
+        loaded[i] = on
+    return loaded
+
+
+def _air_prepare(channels, *, use_bar_per_application, leak_bar_per_s, refill_bar_per_rev,
+                 band_bar, brake_channel="brake_pedal_pct", speed_channel="engine_speed_rpm",
+                 time_channel="time_s", **_):
+    if AIR_LOADED_CHANNEL in channels:
+        return channels
+    need = [c for c in (time_channel, speed_channel, brake_channel) if c not in channels]
+    if need:
+        raise BusmapError(f"the cycle has no channel(s) {', '.join(need)} (the air compressor "
+                          "effect needs them)")
+    out = dict(channels)
+    out[AIR_LOADED_CHANNEL] = air_governor_loaded(
+        channels[time_channel], channels[speed_channel], channels[brake_channel],
+        use_bar_per_application=use_bar_per_application, leak_bar_per_s=leak_bar_per_s,
+        refill_bar_per_rev=refill_bar_per_rev, band_bar=band_bar)
+    return out
+
+
+def air_compressor_power_w(engine_speed_rpm, channels=None, *, loaded_power_w, ref_rpm,
+                           use_bar_per_application, leak_bar_per_s, refill_bar_per_rev,
+                           band_bar, unloaded_power_w=0.0, brake_channel="brake_pedal_pct",
+                           speed_channel="engine_speed_rpm", time_channel="time_s"
+                           ) -> np.ndarray:
+    """An air compressor loaded after brake use (:func:`air_governor_loaded`): loaded
+    ``loaded_power_w``, unloaded ``unloaded_power_w``, both at ``ref_rpm`` and ∝ engine speed
+    (delivery ∝ speed at a fixed displacement). W."""
+    n = np.asarray(engine_speed_rpm, float)
+    loaded = _channel(channels, AIR_LOADED_CHANNEL, n)
+    power = (loaded * float(loaded_power_w) + (1.0 - loaded) * float(unloaded_power_w)) \
+        * n / float(ref_rpm)
+    return np.where(_running(n), power, 0.0)
+
+
+def road_force_power_w(engine_speed_rpm, channels=None, *, efficiency, constant_n=0.0,
+                       linear_n_s_per_m=0.0, quadratic_n_s2_per_m2=0.0, inertial_mass_kg=0.0,
+                       grade_mass_kg=0.0, grade_channel="road_grade", segment_start_s=(),
+                       segment_mass_kg=(), rolling_f=0.0, rotating_mass_factor=0.0,
+                       speed_channel="vehicle_speed_m_per_s",
+                       acceleration_channel="acceleration_m_per_s2", time_channel="time_s"
+                       ) -> np.ndarray:
+    """A road load the bus model lacks, as crankshaft power: ΔF = c0 + c1 v + c2 v²
+    + m_i a + m_g g sin(atan G) + Δm(t) (g (f cos θ + sin θ) + (1 + e) a), Δm(t) the extra
+    mass of the stop-to-stop segment (passengers; segments start at ``segment_start_s``);
+    P = ΔF v / η when it loads the engine, ΔF v η when it drives it (road-load equation of
+    Yılmazlar & Taymaz 2024 Eq. 3; grade G from an altitude or DEM channel). W."""
+    n = np.asarray(engine_speed_rpm, float)
+    v = np.nan_to_num(_channel(channels, speed_channel, n))
+    force = float(constant_n) + float(linear_n_s_per_m) * v + float(quadratic_n_s2_per_m2) * v * v
+    a = None
+    if float(inertial_mass_kg) or len(segment_mass_kg):
+        a = np.nan_to_num(_channel(channels, acceleration_channel, n))
+        force = force + float(inertial_mass_kg) * a
+    theta = 0.0
+    if float(grade_mass_kg) or len(segment_mass_kg):
+        grade = channels.get(grade_channel) if channels is not None else None
+        if grade is not None or float(grade_mass_kg):
+            theta = np.arctan(np.nan_to_num(_channel(channels, grade_channel, n)))
+        force = force + float(grade_mass_kg) * G_M_PER_S2 * np.sin(theta)
+    if len(segment_mass_kg):
+        starts = np.asarray(segment_start_s, float)
+        dm = np.asarray(segment_mass_kg, float)
+        t = _channel(channels, time_channel, n)
+        k = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, dm.size - 1)
+        force = force + dm[k] * (G_M_PER_S2 * (float(rolling_f) * np.cos(theta) + np.sin(theta))
+                                 + (1.0 + float(rotating_mass_factor)) * a)
+    p = force * v
+    eta = float(efficiency)
+    return np.where(_running(n), np.where(p > 0, p / eta, p * eta), 0.0)
+
+
+def gated_power_w(engine_speed_rpm, channels=None, *, power_w, channel, low=-np.inf,
+                  high=np.inf) -> np.ndarray:
+    """A constant power while a channel is within [low, high] (an idle fuel offset: vehicle
+    speed ≈ 0; a cold engine's extra friction: coolant below a temperature), W."""
+    n = np.asarray(engine_speed_rpm, float)
+    x = _channel(channels, channel, n)
+    on = (x >= float(low)) & (x <= float(high))
+    return np.where(_running(n) & on, float(power_w), 0.0)
+
+
+def _check_segments(p: dict) -> None:
+    starts, dm = p.get("segment_start_s", ()), p.get("segment_mass_kg", ())
+    if len(starts) != len(dm):
+        raise ValueError("segment_start_s and segment_mass_kg need the same length")
+    if len(starts) and np.any(np.diff(np.asarray(starts, float)) <= 0):
+        raise ValueError("segment_start_s must increase strictly")
+    if not 0 < float(p["efficiency"]) <= 1:
+        raise ValueError("efficiency must be in (0, 1]")
+
+
+register_form("fan_cubic", fan_cubic_power_w, required=("power_w", "n0_rpm"),
+              optional=("engage_channel", "on_above", "speed_channel"), check=_check_law)
+register_form("aircon_cycling", aircon_cycling_power_w,
+              required=("power_w", "full_power_rpm", "duty_ambient_degc", "duty"),
+              optional=("period_s", "phase_s", "ambient_channel", "time_channel"),
+              check=_check_table(("duty_ambient_degc", "duty")))
+register_form("air_compressor_governor", air_compressor_power_w,
+              required=("loaded_power_w", "ref_rpm", "use_bar_per_application",
+                        "leak_bar_per_s", "refill_bar_per_rev", "band_bar"),
+              optional=("unloaded_power_w", "brake_channel", "speed_channel", "time_channel"),
+              prepare=_air_prepare)
+register_form("gated_power", gated_power_w, required=("power_w", "channel"),
+              optional=("low", "high"))
+register_form("road_force", road_force_power_w, required=("efficiency",),
+              optional=("constant_n", "linear_n_s_per_m", "quadratic_n_s2_per_m2",
+                        "inertial_mass_kg", "grade_mass_kg", "grade_channel", "segment_start_s",
+                        "segment_mass_kg", "rolling_f", "rotating_mass_factor", "speed_channel",
+                        "acceleration_channel", "time_channel"), check=_check_segments)
+
+
 # ---- an effect ------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Effect:
@@ -191,7 +384,10 @@ class Effect:
 
     def power_w(self, engine_speed_rpm, channels: dict | None = None) -> np.ndarray:
         """Its power at the crankshaft, W, at engine speeds (rpm) and the cycle's channels."""
-        return FORMS[self.form].power_w(engine_speed_rpm, channels, **self.parameters)
+        form = FORMS[self.form]
+        if form.prepare is not None:
+            channels = form.prepare(dict(channels or {}), **self.parameters)
+        return form.power_w(engine_speed_rpm, channels, **self.parameters)
 
     def stepper(self, channels: dict | None = None) -> Callable[[int, float], float]:
         """``f(i, n)``: the power at step ``i`` of a cycle whose channels are given (arrays
@@ -199,6 +395,8 @@ class Effect:
         form = FORMS[self.form]
         params = self.parameters
         chans = {k: np.asarray(v, float) for k, v in (channels or {}).items()}
+        if form.prepare is not None:
+            chans = {k: np.asarray(v, float) for k, v in form.prepare(chans, **params).items()}
         # Fail now (before a long run) if the form cannot be evaluated on this cycle.
         form.power_w(np.full(1, 1000.0), {k: v[:1] for k, v in chans.items()}, **params)
 

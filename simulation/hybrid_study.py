@@ -71,6 +71,7 @@ class StudySettings:
     ecms_candidates: int
     ecms_rounds: int
     ecms_soc_tolerance: float
+    ecms_soc_feedback: float
     workers: int
     figure_reductor: float
     figure_motsize: float
@@ -194,20 +195,26 @@ def energy_balance(tr: pl.DataFrame, bank: UltracapBank, dt_s: float) -> dict:
 
 # ---- ECMS -----------------------------------------------------------------------------------
 def ecms_run(tables: ControlTables, bank: UltracapBank, dt_s: float, s_g_per_j: np.ndarray,
-             soc_initial: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+             soc_initial: float, soc_feedback: float = 0.0
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """ECMS forward runs for several equivalence factors at once (one row each): at every
-    step the feasible control minimising fuel + s · (stored energy drawn), g.  Returns
+    step the feasible control minimising fuel + s(x) · (stored energy drawn), g, with
+    s(x) = s · (1 + soc_feedback · (soc_initial − x) / (soc_max − soc_min)) (the SOC
+    feedback of adaptive ECMS, Onori, Serrao & Rizzoni, "Hybrid Electric Vehicles: Energy
+    Management Strategies", 2016, §5.4: energy is dearer the emptier the bank).  Returns
     (fuel g, final SOC, controls: runs × steps)."""
-    s = np.asarray(s_g_per_j, float)[:, None]
-    soc = np.full((len(s), 1), float(soc_initial))
+    s0 = np.asarray(s_g_per_j, float)[:, None]
+    span = bank.soc_max - bank.soc_min
+    soc = np.full((len(s0), 1), float(soc_initial))
     steps = tables.fuel_g.shape[0]
-    chosen = np.empty((len(s), steps), np.int64)
-    fuel = np.zeros(len(s))
-    rows = np.arange(len(s))
+    chosen = np.empty((len(s0), steps), np.int64)
+    fuel = np.zeros(len(s0))
+    rows = np.arange(len(s0))
     e_now = bank.stored_energy_j
     for k in range(steps):
         soc_next, _, ok = bank.step(soc, tables.electrical_power_w[k][None, :], dt_s)
         ok &= tables.feasible[k][None, :]
+        s = s0 * (1.0 + soc_feedback * (soc_initial - soc) / span)
         cost = tables.fuel_g[k][None, :] + s * (e_now(soc) - e_now(soc_next))
         best = np.argmin(np.where(ok, cost, np.inf), axis=1)
         chosen[:, k] = best
@@ -224,13 +231,17 @@ def tune_ecms(tables: ControlTables, bank: UltracapBank, st: StudySettings) -> d
     best = None
     for _ in range(st.ecms_rounds):
         cand = np.linspace(lo, hi, st.ecms_candidates)
-        fuel, soc_end, controls = ecms_run(tables, bank, st.dt_s, cand, st.soc_initial)
+        fuel, soc_end, controls = ecms_run(tables, bank, st.dt_s, cand, st.soc_initial,
+                                           st.ecms_soc_feedback)
         good = np.flatnonzero(soc_end >= st.soc_initial - st.ecms_soc_tolerance)
         if not good.size:
             break
         j = int(good[0])
+        # the charge left above the initial, valued at the factor (Sciarretta & Guzzella)
+        surplus_j = float(bank.stored_energy_j(soc_end[j]) - bank.stored_energy_j(st.soc_initial))
         best = {"equivalence_g_per_j": float(cand[j]), "fuel_g": float(fuel[j]),
-                "final_soc": float(soc_end[j]), "controls": controls[j]}
+                "final_soc": float(soc_end[j]), "controls": controls[j],
+                "soc_corrected_fuel_g": float(fuel[j]) - float(cand[j]) * surplus_j}
         if j == 0:
             break
         lo, hi = float(cand[j - 1]), float(cand[j])
@@ -269,6 +280,7 @@ def _run_group(args) -> list[dict]:
                 row.update({"ecms_fuel_g": e["fuel_g"],
                             "ecms_saving_pct": 100.0 * (1.0 - e["fuel_g"] / conv_fuel),
                             "ecms_final_soc": e["final_soc"],
+                            "ecms_soc_corrected_fuel_g": e["soc_corrected_fuel_g"],
                             "ecms_equivalence_g_per_j": e["equivalence_g_per_j"],
                             "ecms_time_s": time.perf_counter() - t1})
             row["time_s"] = time.perf_counter() - t0
@@ -334,6 +346,7 @@ def study(bus, cycle, motor: MotorGenerator, st: StudySettings, *, progress=None
                        "dp_final_soc": float(sol.states[-1]),
                        "ecms_fuel_g": e["fuel_g"], "ecms_saving_pct": 100 * (1 - e["fuel_g"] / conv),
                        "ecms_final_soc": e["final_soc"],
+                       "ecms_soc_corrected_fuel_g": e["soc_corrected_fuel_g"],
                        "ecms_equivalence_g_per_j": e["equivalence_g_per_j"],
                        "ecms_above_dp_pct": 100 * (e["fuel_g"] / fuel_n - 1),
                        "sweep_mean_ecms_above_dp_pct": float(

@@ -1,0 +1,406 @@
+"""``busmap gap``: where the identified bus and the measurement disagree, which missing effect
+explains it, and the model with that effect added (issue 9).
+
+1. **Simulate the recorded drive** (:func:`simulate_drive`): the bus identified from the
+   recording (``OUT/bus.toml``) drives the recorded speed trace backwards (kinematic mode of
+   :func:`simulation.vehicle.simulate`: the trace is imposed, the powertrain gives what it
+   needs), with the grade the recording states (VDS pitch SPN 583, else the DEM's through
+   the road stage when ``--dem`` is given, else 0), the recorded channels (ambient AMB
+   SPN 171, coolant ET1 SPN 110, fan FD SPN 1638/1639, brake EBC1 SPN 521, the parasitic
+   power EEC3 SPN 2978 the engine knows of). The simulated fuel goes through the fuel
+   signal's first-order lag (aligned.json ``fuel_lag``) so that it is compared with LFE
+   SPN 183 as the sensor reports it.
+2. **Residual** r = measured − simulated fuel rate, as means over ``[gap] window_s``
+   windows; its metrics (RMSE, cumulative error, R²) and its table by regime and bands
+   (:mod:`identification.gap_tables`).
+3. **Candidates** (:mod:`identification.gap_effects`): each a physical form of
+   :mod:`simulation.effects`, linearised around the simulated operating points (the
+   identified map's slope ∂F/∂T), fitted by bounded least squares, ranked by the time-
+   blocked cross-validated improvement and BIC, checked for plausibility.
+4. The winner goes into a bus file as ``[[effects]]`` data (``OUT/gap/bus_stepK.toml``, the
+   last one copied to ``OUT/bus_gap.toml``), the drive is re-simulated for real, and 2–4 repeat
+   until no candidate improves the held-out fit significantly.
+
+Nothing here knows which effect a recording hides: every candidate is tried on every drive.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from acquisition.errors import BusmapError, InputError
+
+RAD_S_PER_RPM = 2.0 * np.pi / 60.0
+REPORT_JSON = "gap_report.json"
+REPORT_HTML = "gap_report.html"
+
+
+# ---- the recorded drive as a cycle ----------------------------------------------------------
+def _filled(df: pl.DataFrame, column: str) -> np.ndarray | None:
+    """A column as float, linear across nulls, ends held; None when it has no value."""
+    if column not in df.columns:
+        return None
+    s = df[column].cast(pl.Float64).fill_nan(None)
+    if s.null_count() == s.len():
+        return None
+    return s.interpolate().fill_null(strategy="forward").fill_null(strategy="backward").to_numpy()
+
+
+def valid_share(df: pl.DataFrame, column: str) -> float:
+    """Share of rows where ``column`` holds a number."""
+    if column not in df.columns or df.height == 0:
+        return 0.0
+    s = df[column].cast(pl.Float64).fill_nan(None)
+    return 1.0 - s.null_count() / s.len()
+
+
+@dataclass
+class Drive:
+    """The recorded drive on its 10 Hz grid: the cycle the bus model drives, the measured
+    fuel and the signals the tables and candidates use."""
+
+    cycle: object
+    time_s: np.ndarray
+    measured_fuel_g_per_h: np.ndarray
+    signals: dict[str, np.ndarray]
+    grade_source: str
+    fuel_time_constant_s: float
+    notes: list[str] = field(default_factory=list)
+
+
+def road_grade_from_altitude(aligned_path: Path, dem: Path | None, settings) -> np.ndarray | None:
+    """Grade over the aligned grid from the road stage (identification/road.py): DEM when
+    ``dem`` is given, else the GPS/VDS altitude; None without any elevation."""
+    from identification.road import identify, read_aligned
+
+    df, _ = read_aligned(aligned_path)
+    try:
+        road, *_ = identify(df, settings.section("identification.road"), dem, None)
+    except InputError:
+        return None
+    return road["grade"].cast(pl.Float64).fill_null(0.0).to_numpy()
+
+
+def build_drive(out: Path, cfg: dict, settings, dem: Path | None = None) -> Drive:
+    """The recorded drive of ``OUT/aligned.parquet`` as a :class:`~simulation.cycles.Cycle`
+    with its measured channels (see the module docstring)."""
+    from identification.driveline import read_aligned
+    from simulation.commands import smooth_speed
+    from simulation.cycles import STOP_SPEED_M_PER_S, Cycle
+
+    df, ident = read_aligned(out / "aligned.parquet")
+    notes = []
+    t_abs = df["time_s"].cast(pl.Float64).to_numpy()
+    t = t_abs - t_abs[0]
+    speed = _filled(df, "vehicle_speed_m_per_s")
+    if speed is None:
+        raise InputError("no vehicle speed (CCVS SPN 84): no trace to simulate",
+                         path=out / "aligned.parquet")
+    fuel = df["fuel_rate_g_per_h"].cast(pl.Float64).fill_nan(None).to_numpy() \
+        if "fuel_rate_g_per_h" in df.columns else None
+    if fuel is None or not np.isfinite(fuel).any():
+        raise InputError("no fuel rate (LFE SPN 183): nothing to compare the model with",
+                         path=out / "aligned.parquet")
+    # Grade the recording states: pitch, else the DEM's; the GPS altitude's grade is a
+    # candidate effect (the recording does not state it), not an input.
+    grade, source = np.zeros(t.size), "none (no VDS pitch, no --dem): 0"
+    road_grade = None
+    if valid_share(df, "pitch_deg") >= cfg["min_valid_share"]:
+        grade, source = np.tan(np.radians(_filled(df, "pitch_deg"))), "VDS pitch (SPN 583)"
+    elif dem is not None:
+        g = road_grade_from_altitude(out / "aligned.parquet", dem, settings)
+        if g is not None:
+            grade, source = g, "DEM (road stage)"
+    else:
+        road_grade = road_grade_from_altitude(out / "aligned.parquet", None, settings)
+        if road_grade is None:
+            notes.append("no GPS/VDS altitude: no road-grade candidate")
+    channels = {"time_s": t}
+    for name, column in (("engine_speed_rpm", "engine_speed_rpm"),
+                         ("acceleration_m_per_s2", "acceleration_m_per_s2"),
+                         ("coolant_temp_degc", "coolant_temp_degc"),
+                         ("ambient_temp_degc", "ambient_air_temp_degc"),
+                         ("fan_drive_state", "fan_drive_state"),
+                         ("fan_speed_rpm", "fan_speed_rpm"),
+                         ("brake_pedal_pct", "brake_pedal_pct"),
+                         ("vehicle_mass_kg", "vehicle_mass_kg")):
+        values = _filled(df, column)
+        if values is not None:
+            channels[name] = values
+        else:
+            notes.append(f"aligned.parquet {column}: no value, no {name} channel")
+    if "brake_pedal_pct" not in channels and _filled(df, "brake_switch") is not None:
+        channels["brake_pedal_pct"] = 100.0 * _filled(df, "brake_switch")
+    par = _filled(df, "engine_parasitic_torque_nm")
+    if par is not None and "engine_speed_rpm" in channels:
+        channels["parasitic_power_w"] = par * channels["engine_speed_rpm"] * RAD_S_PER_RPM
+    if road_grade is not None:
+        channels["road_grade"] = road_grade
+    cycle = Cycle(t, speed, grade, speed < STOP_SPEED_M_PER_S, out.name, channels=channels)
+    if cfg["speed_smoothing_s"]:
+        cycle = smooth_speed(cycle, cfg["speed_smoothing_s"])
+    cycle.channels["vehicle_speed_m_per_s"] = cycle.speed_m_per_s
+    signals = {k: v for k, v in channels.items()}
+    signals["vehicle_speed_m_per_s"] = cycle.speed_m_per_s
+    signals["grade"] = grade
+    gear = _filled(df, "current_gear")
+    if gear is not None:
+        signals["gear"] = gear
+    tau = float(((ident or {}).get("fuel_lag") or {}).get("time_constant_s") or 0.0)
+    return Drive(cycle, t, fuel, signals, source, tau, notes)
+
+
+# ---- simulate and compare -------------------------------------------------------------------
+def first_order_lag(x: np.ndarray, dt_s: float, tau_s: float) -> np.ndarray:
+    """y' = (x − y)/τ by the exact discretisation of a first-order lag (zero-order hold),
+    the LFE fuel signal's lag (aligned.json ``fuel_lag.time_constant_s``)."""
+    if tau_s <= 0:
+        return np.asarray(x, float)
+    from scipy.signal import lfilter
+
+    a = np.exp(-dt_s / tau_s)
+    x = np.asarray(x, float)
+    y, _ = lfilter([1 - a], [1, -a], x, zi=[a * x[0]])
+    return y
+
+
+def sensor_view(x: np.ndarray, drive: Drive, dt_s: float) -> np.ndarray:
+    """A simulated fuel-rate trace as the aligned measurement shows it: through the fuel
+    signal's lag, then advanced by its time constant (aligned.parquet's fuel_rate_g_per_h is
+    advanced by the whole delay)."""
+    y = first_order_lag(x, dt_s, drive.fuel_time_constant_s)
+    shift = int(round(drive.fuel_time_constant_s / dt_s))
+    return np.r_[y[shift:], np.full(shift, y[-1])] if shift else y
+
+
+def simulate_drive(bus, drive: Drive, dt_s: float) -> pl.DataFrame:
+    """Backward simulation of the recorded trace, on the drive's grid."""
+    from simulation.vehicle import simulate
+
+    sim, _ = simulate(bus, drive.cycle, mode="backward", dt_s=dt_s)
+    return sim
+
+
+def on_grid(sim: pl.DataFrame, drive: Drive, column: str) -> np.ndarray:
+    """A simulated column at the drive's times (linear)."""
+    return np.interp(drive.time_s, sim["time_s"].to_numpy(), sim[column].cast(pl.Float64).to_numpy())
+
+
+@dataclass
+class Windows:
+    """Means over ``window_s`` windows: the index of every 10 Hz row, which windows count
+    (every row has a measured fuel rate), and the window's length in rows."""
+
+    index: np.ndarray
+    count: int
+    valid: np.ndarray
+    rows: np.ndarray
+
+    @classmethod
+    def of(cls, time_s: np.ndarray, measured: np.ndarray, window_s: float) -> "Windows":
+        idx = np.floor((time_s - time_s[0]) / window_s).astype(np.int64)
+        count = int(idx[-1]) + 1
+        rows = np.bincount(idx, minlength=count)
+        bad = np.bincount(idx, weights=(~np.isfinite(measured)).astype(float), minlength=count)
+        return cls(idx, count, (bad == 0) & (rows > 0), rows)
+
+    def mean(self, x: np.ndarray) -> np.ndarray:
+        """Window means of a 10 Hz series (only the valid windows)."""
+        x = np.nan_to_num(np.asarray(x, float))
+        sums = np.bincount(self.index, weights=x, minlength=self.count)
+        return (sums / np.maximum(self.rows, 1))[self.valid]
+
+
+def metrics(measured: np.ndarray, simulated: np.ndarray, window_s: float) -> dict:
+    """RMSE of the fuel rate (g/h), cumulative fuel error (simulated − measured, % of the
+    measured) and R² of the window means."""
+    r = measured - simulated
+    total = float(np.sum(measured))
+    ss = float(np.sum((measured - measured.mean()) ** 2))
+    return {"fuel_rate_rmse_g_per_h": float(np.sqrt(np.mean(r ** 2))),
+            "cumulative_fuel_error_pct": float(100.0 * (np.sum(simulated) - total) / total),
+            "r2": float(1.0 - np.sum(r ** 2) / ss) if ss > 0 else float("nan"),
+            "measured_fuel_g": float(total * window_s / 3600.0),
+            "simulated_fuel_g": float(np.sum(simulated) * window_s / 3600.0)}
+
+
+def map_slope_g_per_h_per_nm(bus, sim: pl.DataFrame, step_nm: float) -> np.ndarray:
+    """∂F/∂T of the identified fuel map at the simulated operating points (n, T_map), by a
+    central difference of ``step_nm``; 0 where the engine is under fuel cut."""
+    n = sim["engine_speed_rpm"].to_numpy()
+    t_i = sim["engine_indicated_torque_nm"].to_numpy()
+    t_map = t_i - sim["engine_friction_torque_nm"].to_numpy()
+    eng = bus.engine
+    hi = eng.map_fuel_g_per_h(n, t_map + step_nm, outside="nearest")
+    lo = eng.map_fuel_g_per_h(n, t_map - step_nm, outside="nearest")
+    slope = (hi - lo) / (2.0 * step_nm)
+    return np.where(t_i > 0, np.maximum(slope, 0.0), 0.0)
+
+
+@dataclass
+class State:
+    """One simulation of the drive with a bus, and its residual over the windows."""
+
+    bus: object
+    sim: pl.DataFrame
+    simulated: np.ndarray      # window means, sensor view, g/h
+    residual: np.ndarray       # measured − simulated, window means, g/h
+    slope: np.ndarray          # ∂F/∂T on the simulation's grid (10 Hz), g/h per N m
+    metrics: dict
+    elapsed_s: float
+
+
+def evaluate(bus, drive: Drive, windows: Windows, measured_w: np.ndarray, cfg: dict) -> State:
+    start = time.perf_counter()
+    sim = simulate_drive(bus, drive, cfg["dt_s"])
+    fuel = sensor_view(on_grid(sim, drive, "fuel_rate_g_per_h"), drive, cfg["dt_s"])
+    simulated = windows.mean(fuel)
+    slope = map_slope_g_per_h_per_nm(bus, sim, cfg["slope_step_nm"])
+    return State(bus, sim, simulated, measured_w - simulated, slope,
+                 metrics(measured_w, simulated, cfg["window_s"]), time.perf_counter() - start)
+
+
+# ---- the workflow ---------------------------------------------------------------------------
+def ensure_run(recording: Path | None, out: Path, config: str | None, dem: Path | None,
+               progress) -> None:
+    """``busmap run``'s stages when OUT has no bus.toml yet."""
+    if (out / "bus.toml").is_file() and (out / "aligned.parquet").is_file():
+        return
+    if recording is None:
+        raise InputError("no bus.toml and aligned.parquet in the run folder, and no recording "
+                         "to identify the bus from", path=out)
+    from identification.run import STAGES, run_all
+
+    progress(f"no bus.toml in {out}: running the identification first")
+    run_all(recording, out, list(STAGES), config=config, dem=dem, progress=progress)
+    if not (out / "bus.toml").is_file():
+        raise BusmapError(f"the identification wrote no {out / 'bus.toml'} (see "
+                          f"{out / 'run_log.json'})")
+
+
+def gap_settings(settings) -> dict:
+    """``[gap]`` with its subtables."""
+    cfg = dict(settings.section("gap"))
+    return cfg
+
+
+def run_gap(out: Path, settings, *, recording: Path | None = None, dem: Path | None = None,
+            config: str | None = None, progress=print) -> dict:
+    """The whole workflow into ``OUT`` (see the module docstring); returns the report."""
+    from identification import gap_effects, gap_report, gap_tables
+    from simulation.bus import load_bus
+
+    out = Path(out)
+    timings = {}
+    t0 = time.perf_counter()
+    ensure_run(recording, out, config, dem, progress)
+    timings["identification_s"] = round(time.perf_counter() - t0, 3)
+    cfg = gap_settings(settings)
+    t1 = time.perf_counter()
+    bus_path = out / "bus.toml"
+    bus = load_bus(bus_path)
+    drive = build_drive(out, cfg, settings, dem)
+    windows = Windows.of(drive.time_s, drive.measured_fuel_g_per_h, cfg["window_s"])
+    if windows.valid.sum() < cfg["min_windows"]:
+        raise InputError(f"only {int(windows.valid.sum())} windows of {cfg['window_s']:g} s "
+                         f"have a measured fuel rate (at least {cfg['min_windows']} needed)",
+                         path=out / "aligned.parquet")
+    measured_w = windows.mean(drive.measured_fuel_g_per_h)
+    timings["drive_s"] = round(time.perf_counter() - t1, 3)
+    gap_dir = out / "gap"
+    gap_dir.mkdir(parents=True, exist_ok=True)
+    state = evaluate(bus, drive, windows, measured_w, cfg)
+    baseline = state
+    progress(f"baseline  RMSE {state.metrics['fuel_rate_rmse_g_per_h']:7.0f} g/h  cumulative "
+             f"{state.metrics['cumulative_fuel_error_pct']:+6.2f} %  R² {state.metrics['r2']:.3f}"
+             f"  ({state.elapsed_s:.1f} s)")
+    tables_before = gap_tables.regime_table(drive, windows, state.residual, cfg)
+    steps, rejected, rankings = [], [], []
+    effects = list(bus.effects)
+    for k in range(1, cfg["max_steps"] + 1):
+        ts = time.perf_counter()
+        ranking = gap_effects.rank_candidates(drive, windows, state, cfg)
+        fit_s = time.perf_counter() - ts
+        rankings.append(ranking)
+        winner = next((c for c in ranking if c["accepted"]), None)
+        if winner is None:
+            rejected += [c for c in ranking]
+            progress(f"step {k}: no candidate improves the held-out fit significantly "
+                     f"({fit_s:.1f} s)")
+            break
+        effect = gap_effects.to_effect(winner, k)
+        effects.append(effect)
+        new_bus = bus.replace(effects=tuple(effects))
+        step_path = gap_dir / f"bus_step{k}.toml"
+        gap_effects.write_bus_with_effects(bus_path, step_path,
+                                           [e for e in effects if e not in bus.effects], out)
+        new_state = evaluate(new_bus, drive, windows, measured_w, cfg)
+        steps.append({"step": k, "effect": winner["effect"], "form": winner["form"],
+                      "parameters": winner["parameters"], "evidence": winner["evidence"],
+                      "bus_file": str(step_path.relative_to(out)),
+                      "before": state.metrics, "after": new_state.metrics,
+                      "timings_s": {"candidate_fits": round(fit_s, 3),
+                                    "simulation": round(new_state.elapsed_s, 3)}})
+        progress(f"step {k}: {winner['effect']:22} RMSE {new_state.metrics['fuel_rate_rmse_g_per_h']:7.0f}"
+                 f" g/h  cumulative {new_state.metrics['cumulative_fuel_error_pct']:+6.2f} %  "
+                 f"(fits {fit_s:.1f} s, simulation {new_state.elapsed_s:.1f} s)")
+        state = new_state
+        rejected += [c for c in ranking if c is not winner and not c["accepted"]]
+    final_tables = gap_tables.regime_table(drive, windows, state.residual, cfg)
+    verdict = gap_tables.verdict(steps, final_tables, state, cfg)
+    if steps:
+        gap_effects.write_bus_with_effects(bus_path, out / "bus_gap.toml",
+                                           [e for e in effects if e not in bus.effects], out)
+    timings["total_s"] = round(time.perf_counter() - t0, 3)
+    report = {
+        "stage": "gap", "version": 1,
+        "inputs": ["aligned.parquet", "bus.toml"] + (["dem"] if dem else []),
+        "settings": cfg, "grade_source": drive.grade_source, "notes": drive.notes,
+        "baseline": _headline(baseline.metrics), "steps": steps,
+        "final": _headline(state.metrics), "rejected": _rejected(rejected),
+        "verdict": verdict, "regimes_before": tables_before, "regimes_after": final_tables,
+        "rankings": [[_short(c) for c in r] for r in rankings],
+        "bus_file": "bus_gap.toml" if steps else "bus.toml",
+        "timings_s": {**timings, "baseline_simulation": round(baseline.elapsed_s, 3)},
+    }
+    (out / REPORT_JSON).write_text(json.dumps(report, indent=1, default=_plain) + "\n",
+                                   encoding="utf-8")
+    gap_report.write_html(out, report, drive, windows, measured_w, baseline, state)
+    return report
+
+
+def _headline(m: dict) -> dict:
+    return {k: m[k] for k in ("fuel_rate_rmse_g_per_h", "cumulative_fuel_error_pct", "r2",
+                              "measured_fuel_g", "simulated_fuel_g")}
+
+
+def _short(c: dict) -> dict:
+    return {k: c[k] for k in ("effect", "form", "accepted", "why", "cv_improvement_pct",
+                              "cv_t", "delta_bic", "plausible", "parameters")}
+
+
+def _rejected(items: list[dict]) -> list[dict]:
+    seen, out = set(), []
+    for c in items:
+        if c["effect"] in seen:
+            continue
+        seen.add(c["effect"])
+        out.append({"effect": c["effect"], "why": c["why"],
+                    "cv_improvement_pct": c["cv_improvement_pct"], "cv_t": c["cv_t"],
+                    "parameters": c["parameters"]})
+    return out
+
+
+def _plain(obj):
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot write {type(obj).__name__} to JSON")

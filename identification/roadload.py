@@ -1,0 +1,624 @@
+"""Road load of the recorded bus: mass, rolling resistance f, k, w and drag, identified.
+
+Road-load equation (seed 002, Eq. 1; :mod:`simulation.roadload`)::
+
+    F_res = m g sin(atan G) + ½ ρ Cd A v² + m g (f + k v + w v²)
+
+Three estimates, each from other signals:
+
+* **mass** — VW axle weights (SPN 582 by axle SPN 928) per stop-to-stop segment when the
+  bus sends them (:func:`identification.driveline.mass`); otherwise the force balance in
+  accelerations, per segment: with the lockup closed and the service brake released the
+  wheels get F_w = T_b · i_g η_g · η_a / (r/i_a) (T_b = (SPN 513 − 514) × SPN 544, i_g =
+  ETC1 SPN 161 / 191, r/i_a = v / ω_out), and F_w = m ((1 + e) a + g sin θ) + R(v), with
+  R(v) = A + B v + C v² fitted over all such samples together with m (linear least
+  squares) and each segment's m from its own samples with R subtracted; e includes the
+  engine's inertia when the lockup is closed, as :mod:`simulation.vehicle` does. Its
+  standard error is the residual scatter over √Σx².
+* **f, k, w by cumulative fuel** — seed 002 §2.3: the parameters minimise the squared
+  difference between the simulated and the recorded mass of fuel consumed along the route.
+  The simulation is busmap's bus model (:func:`simulation.vehicle.simulate`, backward:
+  the recorded speed imposed) with the identified bus (``OUT/bus.toml``: the maps, ratios,
+  shift schedule, the auxiliaries the engine reports as a ``cycle_channel``), the grade of
+  ``road.parquet`` (else VDS pitch, else level) and the mass above. Solved by
+  :func:`scipy.optimize.least_squares` (trust-region reflective, bounds); covariance
+  s² (JᵀJ)⁻¹ from its Jacobian, inflated by (1 + ρ₁)/(1 − ρ₁) for the lag-1
+  autocorrelation ρ₁ of the residuals (cumulative residuals are far from independent;
+  the AR(1) variance-inflation factor, e.g. Box, Jenkins & Reinsel, "Time Series
+  Analysis", §2.1), t-quantile confidence intervals. Whether the parameters can be told
+  apart is read off the correlation matrix (pairs above ``max_correlation``) and its
+  condition number. w and Cd·A never can: both multiply v² (m g w v² and ½ ρ Cd A v²), so
+  Cd·A is held at its assumed value and w carries the difference — said in the JSON.
+* **coasting check** — samples without fuel (SPN 513 at most ``fuel_cut_torque_pct``)
+  and without the service brake, in neutral or with the lockup closed (so the engine's
+  drag at the wheels is known from SPN 514): R(v) = F_w − (1 + e) m a − m g sin θ,
+  compared per speed bin with the fuel fit.
+
+The fit drives the bus model, so this module, like the gap workflow of
+docs/architecture.md, imports both ``identification`` and ``simulation``; it reads the
+bus only as files (``OUT/bus.toml`` and the maps it names), as any tool's maps would be.
+
+Reference: D. Kitanović et al. (seed 002), "Dynamic programming study of a hybrid electric
+powertrain system for a transit bus", §2.3 and Table 1 (f = 0.01643, k = 0.0003147 s/m,
+w = 1.515e-5 s²/m² for their Belgrade bus).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from acquisition.errors import InputError
+from identification.driveline import (col, mass as vw_mass, near_change, read_aligned,
+                                      stage_document, stop_segments, write_json)
+from simulation.roadload import G_M_PER_S2
+
+KMH_PER_MS = 3.6
+#: Parameter scale: each fitted value is the coefficient's share of the rolling
+#: coefficient at this speed (f, k·v, w·v²), so the three are of one size for the solver.
+SCALE_SPEED_M_PER_S = 10.0
+
+
+# ---------------------------------------------------------------------------- inputs
+def grade_along(time_s: np.ndarray, road: pl.DataFrame | None, pitch_deg: np.ndarray
+                ) -> tuple[np.ndarray, str]:
+    """Road grade (rise/run) at ``time_s``: road.parquet's ``grade`` (busmap road, DEM or
+    GPS altitude smoothed) interpolated on its ``time_s``, else tan(VDS pitch SPN 583), else 0."""
+    if road is not None:
+        rt, rg = col(road, "time_s"), col(road, "grade")
+        ok = np.isfinite(rt) & np.isfinite(rg)
+        if ok.sum() >= 2:
+            return np.interp(time_s, rt[ok], rg[ok]), "road.parquet grade (busmap road)"
+    ok = np.isfinite(pitch_deg)
+    if ok.sum() >= 2:
+        return (np.tan(np.radians(np.interp(time_s, time_s[ok], pitch_deg[ok]))),
+                "VDS pitch SPN 583 (no road.parquet)")
+    return np.zeros(len(time_s)), "none: a level road assumed (no road.parquet, no VDS pitch)"
+
+
+def cumulative_fuel_g(time_s: np.ndarray, fuel_rate_g_per_h: np.ndarray) -> tuple[np.ndarray, int]:
+    """Fuel consumed since the first sample, g (trapezoidal integral of the LFE rate,
+    SPN 183); not-available samples are bridged linearly in time (their count returned)."""
+    ok = np.isfinite(fuel_rate_g_per_h)
+    if ok.sum() < 2:
+        raise InputError("no fuel rate (LFE SPN 183): the road-load fit needs the fuel")
+    rate = np.interp(time_s, time_s[ok], fuel_rate_g_per_h[ok]) / 3600.0
+    steps = 0.5 * (rate[1:] + rate[:-1]) * np.diff(time_s)
+    return np.concatenate([[0.0], np.cumsum(steps)]), int((~ok).sum())
+
+
+def road_load_force_n(speed_m_per_s, mass_kg: float, f: float, k_s_per_m: float,
+                      w_s2_per_m2: float, cd_a_m2: float, air_density_kg_per_m3: float):
+    """R(v) = m g (f + k v + w v²) + ½ ρ Cd A v², N, level road (seed 002 Eq. 1)."""
+    v = np.asarray(speed_m_per_s, float)
+    return (mass_kg * G_M_PER_S2 * (f + k_s_per_m * v + w_s2_per_m2 * v * v)
+            + 0.5 * air_density_kg_per_m3 * cd_a_m2 * v * v)
+
+
+# ---------------------------------------------------------------------------- force balance
+def wheel_force_n(df: pl.DataFrame, bus) -> np.ndarray:
+    """Force the engine gives the wheels, N, where the lockup is closed (NaN elsewhere):
+    F_w = T_b · i_g · η_g^±1 · η_a^±1 · i_a / r, T_b the brake torque (SPN 513 − 514) ×
+    SPN 544, i_g the measured gearbox ratio (ETC1 SPN 161 / 191); the efficiencies divide
+    when the wheels drive the engine. In neutral (ETC2 gear 0 or driveline disengaged) 0."""
+    torque = col(df, "engine_brake_torque_nm")
+    ratio = col(df, "gearbox_ratio")
+    gear = col(df, "current_gear")
+    locked = col(df, "lockup_engaged") == 1
+    ratios = np.asarray(bus.gearbox.ratios)
+    eff = np.asarray(bus.gearbox.efficiencies)
+    idx = np.clip(np.nan_to_num(gear, nan=1).astype(int) - 1, 0, len(ratios) - 1)
+    eta = eff[idx] * bus.gearbox.axle_efficiency
+    eta = np.where(torque >= 0, eta, 1.0 / eta)
+    force = torque * ratio * eta * bus.gearbox.axle_ratio / bus.wheel_radius_m
+    neutral = (gear == 0) | (col(df, "driveline_engaged") == 0)
+    return np.where(neutral, 0.0, np.where(locked & (gear >= 1), force, np.nan))
+
+
+def usable(df: pl.DataFrame, cfg: dict) -> np.ndarray:
+    """Samples whose wheel force is known: moving, service brake released, no shift near."""
+    v = col(df, "vehicle_speed_m_per_s")
+    brake = np.nan_to_num(col(df, "brake_pedal_pct"), nan=0.0)
+    switch = np.nan_to_num(col(df, "brake_switch"), nan=0.0)
+    t = col(df, "time_s")
+    shifting = (near_change(t, col(df, "current_gear"), cfg["shift_guard_s"])
+                | near_change(t, col(df, "lockup_engaged"), cfg["shift_guard_s"])
+                | (col(df, "shift_in_process") == 1))
+    return ((v > cfg["min_speed_m_per_s"]) & (brake <= cfg["max_brake_pedal_pct"])
+            & (switch == 0) & ~shifting)
+
+
+def force_balance(df: pl.DataFrame, bus, grade: np.ndarray, cfg: dict) -> dict | None:
+    """Mass and R(v) = A + B v + C v² from F_w = m ((1 + e) a + g sin θ) + R(v) (least
+    squares over the usable driving samples), and each segment's mass with R subtracted."""
+    e = bus.road.rotating_mass_factor
+    fw = wheel_force_n(df, bus)
+    v, a, t = (col(df, "vehicle_speed_m_per_s"), col(df, "acceleration_m_per_s2"),
+               col(df, "time_s"))
+    x = (1.0 + e) * a + G_M_PER_S2 * np.sin(np.arctan(grade))
+    ok = usable(df, cfg) & np.isfinite(fw) & np.isfinite(x) & (fw > 0)
+    accel = ok & (a >= cfg["min_acceleration_m_per_s2"])
+    if accel.sum() < cfg["min_force_samples"]:
+        return None
+    design = np.column_stack([x[ok], np.ones(ok.sum()), v[ok], v[ok] ** 2])
+    coef, *_ = np.linalg.lstsq(design, fw[ok], rcond=None)
+    m_all, a0, b0, c0 = (float(c) for c in coef)
+    seg = stop_segments(t, np.nan_to_num(v), cfg["stop_speed_m_per_s"], cfg["min_stop_s"])
+    y = fw - (a0 + b0 * v + c0 * v * v)
+    rows = []
+    for s in np.unique(seg[accel]):
+        sel = ok & (seg == s)
+        if (accel & sel).sum() < cfg["min_segment_samples"]:
+            continue
+        sxx = float(np.sum(x[sel] ** 2))
+        m = float(np.sum(x[sel] * y[sel]) / sxx)
+        resid = y[sel] - m * x[sel]
+        se = float(np.std(resid, ddof=1) / math.sqrt(sxx))
+        rows.append({"segment": int(s), "start_s": float(t[seg == s][0]),
+                     "end_s": float(t[seg == s][-1]), "mass_kg": m, "std_error_kg": se,
+                     "n": int(sel.sum())})
+    if not rows:
+        return None
+    masses = np.array([r["mass_kg"] for r in rows])
+    mad = float(np.median(np.abs(masses - np.median(masses))))
+    return {"median": float(np.median(masses)),
+            # standard error of a median: 1.253 σ/√n with σ = 1.4826 MAD
+            "std_error_kg": 1.253 * 1.4826 * mad / math.sqrt(len(rows)),
+            "segments": len(rows), "per_segment": rows, "global_fit_kg": m_all,
+            "road_load_n": {"a_n": a0, "b_n_s_per_m": b0, "c_n_s2_per_m2": c0},
+            "samples": int(ok.sum()), "acceleration_samples": int(accel.sum()),
+            "source": "force balance in accelerations: (SPN 513 − 514) × SPN 544 × ETC1 "
+                      "ratio × efficiencies / (CCVS v / ETC1 SPN 191), lockup closed"}
+
+
+# ---------------------------------------------------------------------------- coasting
+def coasting_check(df: pl.DataFrame, bus, mass_kg: float, grade: np.ndarray, cfg: dict,
+                   model) -> dict:
+    """R(v) = F_w − (1 + e) m a − m g sin θ on samples without fuel, brake or pedal, in
+    neutral or locked (engine drag known), per speed bin beside the fuel fit's R(v)."""
+    fw = wheel_force_n(df, bus)
+    v, a = col(df, "vehicle_speed_m_per_s"), col(df, "acceleration_m_per_s2")
+    cut = col(df, "actual_torque_pct") <= cfg["fuel_cut_torque_pct"]
+    pedal = np.nan_to_num(col(df, "accelerator_pedal_pct"), nan=0.0) <= cfg["coast_max_pedal_pct"]
+    neutral = fw == 0
+    ok = (usable(df, cfg) & pedal & (cut | neutral) & np.isfinite(fw) & np.isfinite(a)
+          & (v >= cfg["coast_min_speed_m_per_s"]))
+    counts = {"samples": int(ok.sum()), "neutral": int((ok & neutral).sum()),
+              "fuel_cut_locked": int((ok & ~neutral).sum())}
+    if ok.sum() < cfg["coast_min_samples"]:
+        return {"status": "not_identified", "counts": counts,
+                "why": f"{int(ok.sum())} coasting samples (fuel cut or neutral, no pedal, no "
+                       f"brake, at least {cfg['coast_min_speed_m_per_s']:g} m/s); "
+                       f"{cfg['coast_min_samples']} needed"}
+    e = bus.road.rotating_mass_factor
+    r = fw - (1 + e) * mass_kg * a - mass_kg * G_M_PER_S2 * np.sin(np.arctan(grade))
+    width = cfg["coast_speed_bin_m_per_s"]
+    bins = np.floor(v[ok] / width)
+    rows = []
+    for b in np.unique(bins):
+        sel = bins == b
+        if sel.sum() < cfg["coast_min_samples"]:
+            continue
+        vm = float(np.mean(v[ok][sel]))
+        measured = float(np.median(r[ok][sel]))
+        fitted = float(model.predict(vm)) if model is not None else float("nan")
+        rows.append({"speed_m_per_s": vm, "n": int(sel.sum()), "coasting_n": measured,
+                     "fuel_fit_n": fitted, "diff_pct": 100 * (measured / fitted - 1)
+                     if fitted else float("nan")})
+    if not rows:
+        return {"status": "not_identified", "counts": counts,
+                "why": f"no speed bin of {width:g} m/s holds {cfg['coast_min_samples']} samples"}
+    diffs = np.array([r_["diff_pct"] for r_ in rows])
+    worst = float(np.nanmax(np.abs(diffs))) if np.isfinite(diffs).any() else float("nan")
+    return {"status": "ok", "counts": counts, "bins": rows, "max_abs_diff_pct": worst,
+            "agrees": bool(worst <= cfg["coast_tolerance_pct"]),
+            "tolerance_pct": cfg["coast_tolerance_pct"],
+            "method": "R = F_w − (1 + e) m a − m g sin θ (fuel cut with the lockup closed: "
+                      "engine drag from SPN 514; neutral: F_w = 0), median per speed bin"}
+
+
+# ---------------------------------------------------------------------------- the fuel fit
+class CumulativeFuelFit:
+    """f, k, w of the bus by matching the simulated to the recorded cumulative fuel
+    (seed 002 §2.3), with busmap's bus model driven backward on the recorded trace.
+
+    Parameters: ``dt_s`` simulation step; ``sample_s`` spacing of the cumulative-fuel
+    residuals; ``lower``/``upper`` bounds of (f, k s/m, w s²/m²) (w's lower bound is also
+    held where the whole v² term m g w + ½ ρ Cd A would turn negative); ``max_nfev``,
+    ``diff_step`` of :func:`scipy.optimize.least_squares`; ``confidence`` of the intervals.
+
+    Learned: ``f_``, ``k_s_per_m_``, ``w_s2_per_m2_``, ``covariance_`` (3×3, in those
+    units), ``ci_`` {name: [lo, hi]}, ``correlation_``, ``condition_number_``,
+    ``fuel_rms_g_``, ``fuel_final_diff_g_``, ``nfev_``, ``autocorrelation_``,
+    ``simulated_``/``recorded_`` (cumulative fuel g at ``times_``), ``initial_`` (the
+    same before the fit).
+    """
+
+    names = ("f", "k_s_per_m", "w_s2_per_m2")
+
+    def __init__(self, dt_s: float, sample_s: float, lower, upper, max_nfev: int,
+                 diff_step: float, confidence: float) -> None:
+        self.dt_s, self.sample_s = dt_s, sample_s
+        self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)
+        self.max_nfev, self.diff_step, self.confidence = max_nfev, diff_step, confidence
+
+    def _scale(self) -> np.ndarray:
+        return np.array([1.0, SCALE_SPEED_M_PER_S, SCALE_SPEED_M_PER_S ** 2])
+
+    def _fuel(self, bus, cycle, theta: np.ndarray) -> np.ndarray:
+        from simulation.vehicle import simulate
+
+        f, k, w = theta / self._scale()
+        road = dataclasses.replace(bus.road, f=float(f), k_s_per_m=float(k), w_s2_per_m2=float(w))
+        sim, _ = simulate(bus.replace(road=road), cycle, mode="backward", dt_s=self.dt_s)
+        t = sim["time_s"].to_numpy()
+        rate = sim["fuel_rate_g_per_h"].to_numpy() / 3600.0
+        cum = np.concatenate([[0.0], np.cumsum(rate[:-1] * np.diff(t))])
+        return np.interp(self.times_, t, cum)
+
+    def fit(self, bus, cycle, recorded_time_s: np.ndarray, recorded_cum_g: np.ndarray,
+            x0) -> "CumulativeFuelFit":
+        from scipy import optimize, stats
+
+        self.bus_ = bus
+        t_end = min(float(cycle.time_s[-1]), float(recorded_time_s[-1]))
+        self.times_ = np.arange(0.0, t_end, self.sample_s)
+        self.recorded_ = np.interp(self.times_, recorded_time_s, recorded_cum_g)
+        scale = self._scale()
+        mg = bus.road.mass_kg * G_M_PER_S2
+        aero = 0.5 * bus.ambient.air_density_kg_per_m3 * bus.road.cd * bus.road.frontal_area_m2
+        lower = self.lower.copy()
+        lower[2] = max(lower[2], -aero / mg)
+        lo, hi = lower * scale, self.upper * scale
+        start = np.clip(np.asarray(x0, float) * scale, lo, hi)
+
+        def residuals(theta):
+            return self._fuel(bus, cycle, theta) - self.recorded_
+
+        r0 = residuals(start)
+        self.initial_ = r0 + self.recorded_
+        sol = optimize.least_squares(residuals, start, bounds=(lo, hi), method="trf",
+                                     diff_step=self.diff_step, max_nfev=self.max_nfev,
+                                     x_scale=np.full(3, 0.005))
+        self.nfev_, self.success_, self.message_ = int(sol.nfev), bool(sol.success), sol.message
+        theta = sol.x
+        self.f_, self.k_s_per_m_, self.w_s2_per_m2_ = (float(v) for v in theta / scale)
+        resid = sol.fun
+        self.simulated_ = resid + self.recorded_
+        n, p = len(resid), 3
+        rho = float(np.corrcoef(resid[:-1], resid[1:])[0, 1]) if n > 3 else 0.0
+        rho = min(max(rho, 0.0), 0.999)
+        self.autocorrelation_ = rho
+        s2 = float(resid @ resid) / max(n - p, 1) * (1 + rho) / (1 - rho)
+        jac = sol.jac / scale  # d residual / d (f, k, w) in their own units
+        jtj = jac.T @ jac
+        cov = s2 * np.linalg.pinv(jtj)
+        self.covariance_ = cov
+        sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+        tq = float(stats.t.ppf(0.5 + self.confidence / 2, max(n - p, 1)))
+        values = (self.f_, self.k_s_per_m_, self.w_s2_per_m2_)
+        self.std_error_ = dict(zip(self.names, (float(s) for s in sd)))
+        self.ci_ = {k: [v - tq * s, v + tq * s] for k, v, s in zip(self.names, values, sd)}
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = cov / np.outer(sd, sd)
+        self.correlation_ = np.nan_to_num(corr)
+        # Of the scaled problem: the spread of the curvature the data give each direction.
+        d = np.sqrt(np.clip(np.diag(jtj), 1e-300, None))
+        self.condition_number_ = float(np.linalg.cond(jtj / np.outer(d, d)))
+        self.active_bounds_ = [k for k, a in zip(self.names, sol.active_mask) if a]
+        self.fuel_rms_g_ = float(np.sqrt(np.mean(resid ** 2)))
+        self.fuel_final_diff_g_ = float(resid[-1])
+        self.t_quantile_ = tq
+        return self
+
+    def predict(self, speed_m_per_s) -> np.ndarray:
+        """R(v) on a level road with the fitted f, k, w and the bus's Cd·A, N."""
+        road = self.bus_.road
+        return road_load_force_n(speed_m_per_s, road.mass_kg, self.f_, self.k_s_per_m_,
+                                 self.w_s2_per_m2_, road.cd * road.frontal_area_m2,
+                                 self.bus_.ambient.air_density_kg_per_m3)
+
+    def force_std_n(self, speed_m_per_s) -> np.ndarray:
+        """Standard error of R(v), N: gᵀ Σ g with g = m g (1, v, v²)."""
+        v = np.atleast_1d(np.asarray(speed_m_per_s, float))
+        grad = self.bus_.road.mass_kg * G_M_PER_S2 * np.column_stack([np.ones_like(v), v, v * v])
+        return np.sqrt(np.einsum("ij,jk,ik->i", grad, self.covariance_, grad))
+
+    def score(self) -> float:
+        """R² of the cumulative fuel (simulated against recorded)."""
+        ss = float(np.sum((self.recorded_ - self.recorded_.mean()) ** 2))
+        return 1.0 - float(np.sum((self.simulated_ - self.recorded_) ** 2)) / ss
+
+
+def identifiability(fit: CumulativeFuelFit, max_correlation: float, max_condition: float
+                    ) -> list[str]:
+    """Plain statements of what the drive cannot tell apart."""
+    out = ["w and Cd·A cannot be told apart on any drive: both multiply v² (m g w v² and "
+           "½ ρ Cd A v²); Cd·A is held at its assumed value and w carries the difference, so "
+           "only their sum m g w + ½ ρ Cd A is identified"]
+    corr = fit.correlation_
+    for i in range(3):
+        for j in range(i + 1, 3):
+            if abs(corr[i, j]) > max_correlation:
+                out.append(f"{fit.names[i]} and {fit.names[j]} cannot be told apart on this "
+                           f"drive (estimate correlation {corr[i, j]:+.3f}, above "
+                           f"{max_correlation:g}): the road-load force at the speeds driven "
+                           "is identified, not each coefficient")
+    if fit.condition_number_ > max_condition:
+        out.append(f"the fit is ill-conditioned (condition number {fit.condition_number_:.3g} "
+                   f"of the scaled normal matrix, above {max_condition:g}): f, k and w are "
+                   "not separately identifiable on this drive")
+    return out
+
+
+# ---------------------------------------------------------------------------- bus.toml
+def update_bus_toml(path: Path, values: dict[str, float], provenance: dict[str, str]) -> None:
+    """Set ``[vehicle]`` keys and their ``[provenance]`` entries in a bus file written by
+    ``busmap maps`` (line edits: the rest of the file stays as written)."""
+    lines = path.read_text(encoding="utf-8").splitlines()
+    section, seen = "", set()
+    for i, line in enumerate(lines):
+        head = re.match(r"^\s*\[([^\]]+)\]\s*$", line)
+        if head:
+            section = head.group(1).strip()
+            continue
+        m = re.match(r'^\s*("?)([A-Za-z0-9_.]+)\1\s*=', line)
+        if not m:
+            continue
+        key = m.group(2)
+        if section == "vehicle" and key in values:
+            lines[i] = f"{key} = {float(values[key])!r}"
+            seen.add(key)
+        elif section == "provenance" and key.startswith("vehicle.") and key[8:] in provenance:
+            lines[i] = f'"{key}" = "{provenance[key[8:]]}"'
+    absent = sorted(set(values) - seen)
+    if absent:
+        raise InputError(f"[vehicle] has no {', '.join(absent)}: not a bus file of busmap maps",
+                         path=path)
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+# ---------------------------------------------------------------------------- plots
+def plot_fuel(fit: CumulativeFuelFit, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, bx) = plt.subplots(2, 1, figsize=(8, 6), sharex=True,
+                                 gridspec_kw={"height_ratios": [3, 1]})
+    minutes = fit.times_ / 60
+    ax.plot(minutes, fit.recorded_ / 1000, label="recorded (LFE SPN 183)", color="k")
+    ax.plot(minutes, fit.initial_ / 1000, label="simulated, assumed road load", ls="--")
+    ax.plot(minutes, fit.simulated_ / 1000, label="simulated, fitted road load")
+    ax.set_ylabel("cumulative fuel, kg")
+    ax.legend()
+    bx.plot(minutes, fit.initial_ - fit.recorded_, ls="--")
+    bx.plot(minutes, fit.simulated_ - fit.recorded_)
+    bx.axhline(0, color="k", lw=0.5)
+    bx.set_ylabel("sim − rec, g")
+    bx.set_xlabel("time, min")
+    fig.suptitle("Cumulative fuel matching (seed 002 §2.3)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_force(fit: CumulativeFuelFit, balance: dict | None, coast: dict, assumed_force,
+               speeds_max: float, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    v = np.linspace(0, max(speeds_max, 1.0), 100)
+    r = fit.predict(v)
+    s = fit.force_std_n(v) * fit.t_quantile_
+    fig, ax = plt.subplots(figsize=(8, 5))
+    ax.plot(v * KMH_PER_MS, r, label="fuel fit")
+    ax.fill_between(v * KMH_PER_MS, r - s, r + s, alpha=0.25, label="confidence band")
+    ax.plot(v * KMH_PER_MS, assumed_force(v), ls="--", label="assumed (pipeline.toml)")
+    if balance:
+        rl = balance["road_load_n"]
+        ax.plot(v * KMH_PER_MS, rl["a_n"] + rl["b_n_s_per_m"] * v + rl["c_n_s2_per_m2"] * v * v,
+                ls=":", label="force balance (engine torque)")
+    for row in coast.get("bins", []):
+        ax.plot(row["speed_m_per_s"] * KMH_PER_MS, row["coasting_n"], "o", color="C3")
+    if coast.get("bins"):
+        ax.plot([], [], "o", color="C3", label="coasting check")
+    ax.set_xlabel("speed, km/h")
+    ax.set_ylabel("road-load force (level road), N")
+    ax.set_ylim(bottom=0)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_mass(mass: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = mass["per_segment"]
+    fig, ax = plt.subplots(figsize=(8, 4))
+    x = [r["segment"] for r in rows]
+    y = [r["mass_kg"] / 1000 for r in rows]
+    err = [r.get("std_error_kg", r.get("iqr_kg", 0.0)) / 1000 for r in rows]
+    ax.errorbar(x, y, yerr=err, fmt="o", ms=3)
+    ax.axhline(mass["median"] / 1000, color="k", lw=1, label=f"median {mass['median']:.0f} kg")
+    ax.set_xlabel("stop-to-stop segment")
+    ax.set_ylabel("mass, t")
+    ax.set_title(f"Mass per segment ({mass['source'].split(':')[0]})")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------- the stage
+def recorded_cycle(df: pl.DataFrame, grade: np.ndarray, stop_speed: float):
+    """The recorded trace as a :class:`simulation.cycles.Cycle` from time 0, with the
+    auxiliary power the engine reports (SPN 2978 × SPN 544 × ω) as ``parasitic_power_w``."""
+    from simulation.cycles import Cycle
+
+    t = col(df, "time_s")
+    v = np.nan_to_num(col(df, "vehicle_speed_m_per_s"), nan=0.0)
+    v = np.where(v < stop_speed, 0.0, v)
+    omega = col(df, "engine_speed_rpm") * 2 * np.pi / 60
+    parasitic = col(df, "engine_parasitic_torque_nm") * omega
+    channels = {"parasitic_power_w": parasitic} if np.isfinite(parasitic).any() else {}
+    return Cycle(t - t[0], v, grade, v < stop_speed, "recording", channels=channels)
+
+
+def _rel(path: Path, out: Path) -> str:
+    return path.relative_to(out).as_posix()
+
+
+def run_stage(out: str | Path, cfg: dict, assumed: dict, aligned: Path | None = None,
+              road: Path | None = None, bus_toml: Path | None = None,
+              output: Path | None = None) -> dict:
+    """Read OUT's aligned.parquet, road.parquet (when there), bus.toml and maps; fit; write
+    OUT/roadload/roadload.json and plots; set bus.toml's [vehicle] road load (and mass
+    when estimated) as identified. Returns the stage document."""
+    from identification.road import read_road
+    from simulation.bus import load_bus
+
+    started = time.monotonic()
+    out = Path(out)
+    aligned = aligned or out / "aligned.parquet"
+    bus_toml = bus_toml or out / "bus.toml"
+    output = output or out / "roadload"
+    road = road if road is not None else (out / "road.parquet" if (out / "road.parquet").is_file()
+                                          else None)
+    df, _ = read_aligned(aligned)
+    if not bus_toml.is_file():
+        raise InputError("no bus file (run `busmap maps` first)", path=bus_toml)
+    bus = load_bus(bus_toml)
+    road_df = read_road(road) if road is not None else None
+    output.mkdir(parents=True, exist_ok=True)
+    inputs = [p for p in (aligned, road, bus_toml) if p is not None]
+    inputs = [_rel(p.resolve(), out.resolve()) if p.resolve().is_relative_to(out.resolve())
+              else p.name for p in inputs]
+    ident: dict = {}
+    nid: list[dict] = []
+    counts: dict = {"rows": df.height}
+    plots: list[dict] = []
+
+    t = col(df, "time_s")
+    grade, grade_source = grade_along(t, road_df, col(df, "pitch_deg"))
+    ident["grade_source"] = grade_source
+    if road_df is None:
+        nid.append({"what": "grade from road.parquet", "why": f"no road.parquet; grade: "
+                                                             f"{grade_source}"})
+
+    # mass: VW per segment, else the force balance
+    vw = vw_mass(df, cfg)
+    balance = force_balance(df, bus, grade, cfg)
+    mass_estimated = False
+    if vw is not None:
+        mass = vw
+        mass_kg = vw["median"]
+    elif balance is not None:
+        mass, mass_kg, mass_estimated = balance, balance["median"], True
+        nid.append({"what": "mass from VW", "why": "no VW axle weights (PGN 65258): mass "
+                                                   "estimated from the force balance"})
+    else:
+        mass, mass_kg = None, bus.road.mass_kg
+        nid.append({"what": "mass", "why": "no VW axle weights and too few accelerations with "
+                                           "the lockup closed for the force balance; bus.toml's "
+                                           "mass kept"})
+    ident["mass_kg"] = (None if mass is None else
+                        {"value": mass_kg, "source": mass["source"], "segments": mass["segments"],
+                         "std_error_kg": mass.get("std_error_kg"),
+                         "per_segment": mass["per_segment"]})
+    if balance is not None:
+        ident["force_balance"] = {k: balance[k] for k in ("median", "std_error_kg", "segments",
+                                                          "global_fit_kg", "road_load_n",
+                                                          "samples", "acceleration_samples")}
+    bus = bus.with_mass(mass_kg)
+
+    cum, filled = cumulative_fuel_g(t, col(df, "fuel_rate_g_per_h"))
+    counts["fuel_samples_bridged"] = filled
+    cycle = recorded_cycle(df, grade, cfg["stop_speed_m_per_s"])
+    fit = CumulativeFuelFit(cfg["simulation_dt_s"], cfg["fuel_sample_s"],
+                            [cfg["f_min"], cfg["k_min_s_per_m"], cfg["w_min_s2_per_m2"]],
+                            [cfg["f_max"], cfg["k_max_s_per_m"], cfg["w_max_s2_per_m2"]],
+                            int(cfg["max_nfev"]), cfg["diff_step"], cfg["confidence"])
+    x0 = [float(assumed["rolling_resistance_f"]), float(assumed["k_s_per_m"]),
+          float(assumed["w_s2_per_m2"])]
+    fit.fit(bus, cycle, t - t[0], cum, x0)
+    rho = bus.ambient.air_density_kg_per_m3
+    cda = bus.road.cd * bus.road.frontal_area_m2
+    speeds = np.asarray(cfg["report_speeds_km_per_h"], float) / KMH_PER_MS
+    force = fit.predict(speeds)
+    fsd = fit.force_std_n(speeds)
+    statements = identifiability(fit, cfg["max_correlation"], cfg["max_condition"])
+    ident["fuel_fit"] = {
+        "f": fit.f_, "k_s_per_m": fit.k_s_per_m_, "w_s2_per_m2": fit.w_s2_per_m2_,
+        "ci": fit.ci_, "confidence": cfg["confidence"], "std_error": fit.std_error_,
+        "correlation": fit.correlation_.tolist(), "condition_number": fit.condition_number_,
+        "residual_autocorrelation": fit.autocorrelation_,
+        "active_bounds": fit.active_bounds_,
+        "fuel_rms_g": fit.fuel_rms_g_, "fuel_final_diff_g": fit.fuel_final_diff_g_,
+        "fuel_final_diff_initial_g": float(fit.initial_[-1] - fit.recorded_[-1]),
+        "recorded_fuel_g": float(fit.recorded_[-1]), "r2": fit.score(),
+        "simulations": fit.nfev_, "converged": fit.success_, "message": fit.message_,
+        "cd_a_m2_held": cda, "air_density_kg_per_m3": rho,
+        "quadratic_n_s2_per_m2": mass_kg * G_M_PER_S2 * fit.w_s2_per_m2_ + 0.5 * rho * cda,
+        "method": "seed 002 §2.3: least squares of simulated − recorded cumulative fuel "
+                  "(busmap bus model, backward, OUT/bus.toml)"}
+    ident["road_load_force_n"] = [
+        {"speed_km_per_h": float(s * KMH_PER_MS), "force_n": float(f),
+         "ci_n": [float(f - fit.t_quantile_ * d), float(f + fit.t_quantile_ * d)]}
+        for s, f, d in zip(speeds, force, fsd)]
+    ident["cannot_tell_apart"] = statements
+    coast = coasting_check(df, bus, mass_kg, grade, cfg, fit)
+    ident["coasting_check"] = coast
+    if coast["status"] != "ok":
+        nid.append({"what": "coasting check", "why": coast["why"]})
+    counts["coasting"] = coast["counts"]
+    counts["simulations"] = fit.nfev_
+
+    # bus.toml: identified values in, their provenance with them
+    cite = (f"identified: roadload.json fuel_fit (cumulative fuel, seed 002 §2.3; "
+            f"{cfg['confidence']:.0%} CI")
+    values = {"f": fit.f_, "k_s_per_m": fit.k_s_per_m_, "w_s2_per_m2": fit.w_s2_per_m2_}
+    prov = {k: f"{cite} {fit.ci_[k][0]:.4g} … {fit.ci_[k][1]:.4g})" for k in values}
+    prov["cd"] = ("assumed: pipeline.toml [identification.assumed] cd (w and Cd·A cannot be "
+                  "told apart: the v² term the data tell is in w_s2_per_m2)")
+    prov["frontal_area_m2"] = ("assumed: pipeline.toml [identification.assumed] frontal_area_m2 "
+                               "(held with cd; see w_s2_per_m2)")
+    if mass_estimated:
+        values["mass_kg"] = mass_kg
+        prov["mass_kg"] = ("identified: roadload.json mass_kg (force balance in accelerations, "
+                           "(SPN 513 − 514) × SPN 544, ETC1 ratio, CCVS)")
+    update_bus_toml(bus_toml, values, prov)
+    ident["bus_toml_updated"] = sorted(values)
+
+    max_speed = float(np.nanpercentile(col(df, "vehicle_speed_m_per_s"), 99.5))
+    assumed_force = lambda v: road_load_force_n(v, mass_kg, x0[0], x0[1], x0[2], cda, rho)  # noqa: E731
+    for name, title, draw in (
+            ("fuel.png", "Cumulative fuel: recorded and simulated", lambda p: plot_fuel(fit, p)),
+            ("force.png", "Road-load force against speed",
+             lambda p: plot_force(fit, balance, coast, assumed_force,
+                                  max(max_speed, speeds.max()), p)),
+            ("mass.png", "Mass per stop-to-stop segment",
+             (lambda p: plot_mass(mass, p)) if mass is not None else None)):
+        if draw is None:
+            continue
+        try:
+            draw(output / name)
+            plots.append({"file": f"{output.name}/{name}", "title": title})
+        except (ValueError, RuntimeError) as err:
+            counts.setdefault("plot_errors", []).append(f"{name}: {err}")
+    doc = stage_document("roadload", inputs, cfg, ident, nid, counts, plots, started,
+                         ["mass_kg", "fuel_fit", "coasting_check"])
+    write_json(doc, output / "roadload.json")
+    return doc

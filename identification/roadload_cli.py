@@ -1,0 +1,73 @@
+"""``busmap roadload OUT [--road OUT/road.parquet] [-o OUT/roadload]``: mass, f, k, w of the
+bus by matching cumulative fuel, with a coasting check; sets them in OUT/bus.toml
+(identification/roadload.py)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from acquisition.errors import InputError
+from acquisition.settings import Settings
+
+
+def roadload_command(sub) -> None:
+    p = sub.add_parser("roadload", help="identify mass, rolling resistance f, k, w (and say "
+                                        "what cannot be told apart); update OUT/bus.toml",
+                       description="Mass from VW per stop-to-stop segment (else the force "
+                                   "balance in accelerations), f, k, w fitted so that busmap's "
+                                   "bus model (OUT/bus.toml, backward on the recorded trace) "
+                                   "matches the recorded cumulative fuel (seed 002 §2.3), "
+                                   "confidence intervals from the Jacobian, a coasting check. "
+                                   "Writes OUT/roadload/roadload.json and plots and sets "
+                                   "OUT/bus.toml's [vehicle] road load as identified.")
+    p.add_argument("out", type=Path, help="the run folder (aligned.parquet, bus.toml and maps; "
+                                          "road.parquet when there)")
+    p.add_argument("--road", type=Path, default=None,
+                   help="road.parquet (busmap road; default OUT/road.parquet when it exists)")
+    p.add_argument("-o", "--output", type=Path, default=None,
+                   help="folder for roadload.json (default OUT/roadload)")
+    p.add_argument("--quiet", action="store_true", help="print nothing")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from identification.roadload import run_stage
+
+    if not args.out.is_dir():
+        raise InputError("not a run folder", path=args.out)
+    settings = Settings.load(args.config)
+    doc = run_stage(args.out, settings.section("identification.roadload"),
+                    settings.section("identification.assumed"), road=args.road,
+                    output=args.output)
+    if not args.quiet:
+        print(summary(doc))
+    return 0
+
+
+def summary(doc: dict) -> str:
+    ident = doc["identified"]
+    lines = [f"roadload: {doc['status']}"]
+    m = ident.get("mass_kg")
+    if m:
+        se = m.get("std_error_kg")
+        lines.append(f"  mass {m['value']:.0f} kg" + (f" ± {se:.0f}" if se else "")
+                     + f" over {m['segments']} segments ({m['source'].split(':')[0]})")
+    fit = ident["fuel_fit"]
+    ci = fit["ci"]
+    lines.append(f"  f {fit['f']:.5f} [{ci['f'][0]:.5f}, {ci['f'][1]:.5f}]  "
+                 f"k {fit['k_s_per_m']:.3g} s/m [{ci['k_s_per_m'][0]:.3g}, {ci['k_s_per_m'][1]:.3g}]  "
+                 f"w {fit['w_s2_per_m2']:.3g} s²/m² [{ci['w_s2_per_m2'][0]:.3g}, "
+                 f"{ci['w_s2_per_m2'][1]:.3g}]")
+    lines.append(f"  cumulative fuel: {fit['recorded_fuel_g']:.0f} g recorded, end difference "
+                 f"{fit['fuel_final_diff_initial_g']:+.0f} g assumed -> {fit['fuel_final_diff_g']:+.0f} g "
+                 f"fitted ({fit['simulations']} simulations)")
+    lines.append("  road load: " + ", ".join(
+        f"{r['speed_km_per_h']:.0f} km/h {r['force_n']:.0f} N" for r in ident["road_load_force_n"]))
+    coast = ident["coasting_check"]
+    if coast["status"] == "ok":
+        lines.append(f"  coasting check: {len(coast['bins'])} speed bins, largest difference "
+                     f"{coast['max_abs_diff_pct']:.1f} % ({'agrees' if coast['agrees'] else 'disagrees'})")
+    for s in ident["cannot_tell_apart"]:
+        lines.append(f"  {s}")
+    for item in doc["not_identified"]:
+        lines.append(f"  not identified: {item['what']}: {item['why']}")
+    return "\n".join(lines)

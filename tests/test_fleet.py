@@ -1,0 +1,339 @@
+"""busmap fleet on a Dask LocalCluster of 2 worker processes: synthetic buses of two series
+(city12 and artic18 from busmap synth, several days each, one day as two rotated files),
+merged per vehicle and per series; merge equals whole; an incremental second run; a worker
+killed mid-run; corrupt and truncated files among good ones; the hive dataset."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BUSMAP = str(ROOT / ".venv" / "bin" / "busmap")
+BUSES = ROOT / "simulation" / "buses"
+START_NS = 1765000000000000000
+DAY_NS = 86400 * 10**9
+
+#: vehicle: (truth bus, [(day, minutes, seed)]). Series by bus model (fleet.toml).
+FLEET = {
+    "city-a": ("city12", [(0, 6, 31), (1, 6, 32)]),
+    "city-b": ("city12", [(0, 10, 33)]),            # one day, logged as two rotated files
+    "artic-a": ("artic18", [(0, 6, 41), (1, 6, 42)]),
+    "artic-b": ("artic18", [(0, 6, 43), (2, 6, 44)]),
+}
+#: held back for the incremental run: city-a's third day
+LATE = ("city-a", "city12", 2, 6, 35)
+
+
+def busmap(*args, check=True):
+    res = subprocess.run([BUSMAP, *map(str, args)], capture_output=True, text=True, cwd=ROOT,
+                         env={**os.environ, "MPLBACKEND": "Agg"})
+    if check and res.returncode != 0:
+        raise AssertionError(f"busmap {' '.join(map(str, args))}: exit {res.returncode}\n"
+                             f"{res.stderr[-3000:]}")
+    return res
+
+
+def _synth_all(jobs, scratch: Path) -> None:
+    """busmap synth for each (vehicle, bus, day, minutes, seed), in parallel."""
+    procs = []
+    for vehicle, bus, day, minutes, seed in jobs:
+        folder = scratch / f"{vehicle}-{day}"
+        procs.append(subprocess.Popen(
+            [BUSMAP, "synth", "-o", str(folder), "--bus", str(BUSES / f"{bus}.toml"),
+             "--minutes", str(minutes), "--seed", str(seed), "--no-log", "--vehicle", vehicle,
+             "--start-ns", str(START_NS + day * DAY_NS + seed * 10**9)],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+    for p in procs:
+        _, err = p.communicate()
+        assert p.returncode == 0, err[-2000:]
+
+
+def _split(src: Path, first: Path, second: Path) -> None:
+    """Two rotated files of one recording, cut at its middle frame time, metadata kept."""
+    from acquisition.formats import write_frames
+    from acquisition.mcap_format import iter_batches, read_metadata, summarize
+
+    meta = read_metadata(src)["busmap.recording"]
+    info = summarize(src)
+    cut = (info["start_ns"] + info["end_ns"]) // 2
+    write_frames(first, iter_batches(src, end_ns=cut), metadata=meta)
+    write_frames(second, iter_batches(src, start_ns=cut), metadata=meta)
+
+
+@pytest.fixture(scope="session")
+def fleet_dir(tmp_path_factory):
+    base = tmp_path_factory.mktemp("fleet")
+    scratch, root = base / "synth", base / "fleet"
+    jobs = [(v, bus, d, m, s) for v, (bus, days) in FLEET.items() for d, m, s in days]
+    _synth_all([*jobs, LATE], scratch)
+    for vehicle, bus, day, _, _ in jobs:
+        (root / vehicle).mkdir(parents=True, exist_ok=True)
+        rec = scratch / f"{vehicle}-{day}" / "recording.mcap"
+        if vehicle == "city-b":
+            _split(rec, root / vehicle / f"day{day}_000.mcap", root / vehicle / f"day{day}_001.mcap")
+        else:
+            shutil.copy(rec, root / vehicle / f"day{day}.mcap")
+    (root / "fleet.toml").write_text('[series]\ncity12 = ["city-a", "city-b"]\n'
+                                     'artic18 = ["artic-a", "artic-b"]\n')
+    return base, root, scratch
+
+
+@pytest.fixture(scope="session")
+def settings():
+    from acquisition.settings import Settings
+
+    return Settings.load(ROOT / "pipeline.toml")
+
+
+@pytest.fixture(scope="session")
+def client(settings):
+    from identification.fleet import make_client
+
+    client, cluster = make_client(settings, workers=2)
+    yield client
+    client.close()
+    cluster.close()
+
+
+@pytest.fixture(scope="session")
+def fleet_runs(fleet_dir, client, settings):
+    """A first run over every file but the late one, then a second with it added."""
+    from identification.fleet import run_fleet
+
+    base, root, scratch = fleet_dir
+    out = base / "out"
+    lines1, lines2 = [], []
+    first = run_fleet(root, out, client, settings, progress=lines1.append)
+    vehicle, _, day, _, _ = LATE
+    shutil.copy(scratch / f"{vehicle}-{day}" / "recording.mcap", root / vehicle / f"day{day}.mcap")
+    second = run_fleet(root, out, client, settings, progress=lines2.append)
+    return out, first, second, lines1, lines2
+
+
+def test_first_run_processes_every_file(fleet_runs):
+    out, first, _, lines, _ = fleet_runs
+    files = sum(len(days) for _, days in FLEET.values()) + 1  # city-b's day is two files
+    assert first["files"] == {"total": files, "processed": files, "unchanged": 0, "ok": files,
+                              "partial": 0, "failed": 0}, first["files"]
+    assert first["vehicles"] == {"artic-a": 2, "artic-b": 2, "city-a": 2, "city-b": 2}
+    assert first["series"] == {"artic18": ["artic-a", "artic-b"], "city12": ["city-a", "city-b"]}
+    # progress: files done/total, frames per second, the dashboard
+    assert any(f"files {files}/{files}" in ln and "frames/s" in ln for ln in lines), lines
+    assert "dashboard http" in lines[0], lines[0]
+    assert first["throughput"]["frames_per_s"] > 0 and first["workers"] == 2
+    groups = {(g["kind"], g["name"]): g for g in first["groups"]}
+    assert len(groups) == 6
+    for g in groups.values():
+        bad = {s: st for s, st in g["stages"].items() if st not in ("ok", "partial")}
+        assert not bad, (g["name"], bad, g["errors"])
+
+
+def test_second_run_processes_only_the_new_file(fleet_runs):
+    _, _, second, _, lines = fleet_runs
+    assert second["files"]["processed"] == 1 and second["files"]["failed"] == 0, second["files"]
+    assert second["vehicles"]["city-a"] == 3
+    merged = {(g["kind"], g["name"]) for g in second["groups"] if not g.get("reused")}
+    assert merged == {("vehicle", "city-a"), ("series", "city12")}, merged
+    assert any("files 1/1" in ln for ln in lines), lines
+
+
+def test_run_folders_look_like_busmap_run(fleet_runs):
+    from tests.test_run import RUN_FILES
+
+    out = fleet_runs[0]
+    for folder in ("city-a", "artic-b", "series/city12", "series/artic18"):
+        missing = [f for f in RUN_FILES if not (out / folder / f).is_file()]
+        assert not missing, (folder, missing)
+        run = json.loads((out / folder / "run.json").read_text())
+        assert run["stages"]["fuelmap"]["status"] in ("ok", "partial"), folder
+
+
+def test_dataset_is_hive_partitioned(fleet_runs):
+    """polars reads the dataset without busmap: vehicle and date from the paths."""
+    out = fleet_runs[0]
+    eec1 = pl.scan_parquet(out / "dataset" / "EEC1" / "**" / "*.parquet",
+                           hive_partitioning=True)
+    per = (eec1.group_by("vehicle", "date").agg(pl.len().alias("frames")).collect()
+           .sort("vehicle", "date"))
+    got = {(r["vehicle"], str(r["date"])) for r in per.iter_rows(named=True)}
+    want = {(v, f"2025-12-{6 + d:02d}") for v, (_, days) in FLEET.items() for d, _, _ in days}
+    want.add((LATE[0], f"2025-12-{6 + LATE[2]:02d}"))
+    assert got == want
+    manifest = json.loads((out / "manifest.json").read_text())
+    total = sum(r["frames"] for r in manifest["files"].values())
+    summaries = sum(json.loads((out / r["part"] / "decoded" / "summary.json").read_text())
+                    ["frames"] for r in manifest["files"].values())
+    assert total == summaries > 0
+    aligned = pl.scan_parquet(out / "dataset" / "aligned" / "**" / "*.parquet",
+                              hive_partitioning=True).select(pl.len()).collect().item()
+    assert aligned == sum(r["rows"] for r in manifest["files"].values())
+
+
+def _bins(folder: Path) -> pl.DataFrame:
+    return pl.read_parquet(folder / "points" / "bins.parquet").sort("speed_bin", "torque_bin")
+
+
+def test_vehicle_points_are_the_sum_of_its_files(fleet_runs):
+    """The reduce step is exact: a vehicle's bins are the sums of its files' bins."""
+    out = fleet_runs[0]
+    manifest = json.loads((out / "manifest.json").read_text())
+    parts = [pl.read_parquet(out / r["part"] / "points" / "bins.parquet")
+             for r in manifest["files"].values() if r["vehicle"] == "artic-b"]
+    summed = (pl.concat(parts).group_by("speed_bin", "torque_bin")
+              .agg(pl.all().sum()).sort("speed_bin", "torque_bin"))
+    got = _bins(out / "artic-b")
+    assert got["n"].to_list() == summed["n"].to_list()
+    np.testing.assert_allclose(got["sum_fuel_g_per_h"], summed["sum_fuel_g_per_h"], rtol=1e-12)
+
+
+@pytest.fixture(scope="session")
+def whole_city_b(fleet_dir):
+    """busmap run on the concatenation of city-b's two rotated files."""
+    base, root, _ = fleet_dir
+    busmap("run", root / "city-b", "-o", base / "whole-city-b")
+    return base / "whole-city-b"
+
+
+def test_merge_equals_whole(fleet_runs, whole_city_b):
+    """city-b's fleet result against busmap run on the concatenation of its files. The
+    steady samples differ only at the cut (windows do not span two files) and through the
+    fuel-signal delay (one FOPDT fit per file, sample-weighted, against one over both)."""
+    from simulation.engine import FuelInterpolator
+    from simulation.maps import read_vfld, read_vmap, read_vtcc
+
+    fleet = fleet_runs[0] / "city-b"
+    a, b = _bins(fleet), _bins(whole_city_b)
+    assert abs(a["n"].sum() - b["n"].sum()) <= 0.01 * b["n"].sum(), (a["n"].sum(), b["n"].sum())
+    lag_a = json.loads((fleet / "aligned.json").read_text())["identified"]["fuel_lag"]["delay_s"]
+    lag_b = json.loads((whole_city_b / "aligned.json").read_text())["identified"]["fuel_lag"]["delay_s"]
+    assert abs(lag_a - lag_b) < 0.05, (lag_a, lag_b)
+    fa, fb = read_vfld(fleet / "maps" / "engine.vfld"), read_vfld(whole_city_b / "maps" / "engine.vfld")
+    np.testing.assert_allclose(fa.full_load_torque_nm, fb.full_load_torque_nm, rtol=1e-3, atol=1.0)
+    np.testing.assert_allclose(fa.motoring_torque_nm, fb.motoring_torque_nm, rtol=1e-3, atol=1.0)
+    ca, cb = read_vtcc(fleet / "maps" / "converter.vtcc"), read_vtcc(whole_city_b / "maps" / "converter.vtcc")
+    np.testing.assert_allclose(ca.torque_ratio, cb.torque_ratio, atol=0.02)
+    ma = FuelInterpolator(read_vmap(fleet / "maps" / "engine.vmap"))
+    mb = FuelInterpolator(read_vmap(whole_city_b / "maps" / "engine.vmap"))
+    clean = pl.read_parquet(whole_city_b / "outliers" / "clean.parquet").filter(~pl.col("rejected"))
+    n, t = clean["engine_speed_rpm"].to_numpy(), clean["torque_nm"].to_numpy()
+    diff = np.abs(ma(n, t) - mb(n, t)) / np.maximum(mb(n, t), 1.0)
+    assert np.median(diff) < 0.005 and diff.max() < 0.03, (np.median(diff), diff.max())
+
+
+def _map_error_pct(folder: Path, truth_vmap: Path) -> float:
+    """Median |map − truth| / truth in % over the run's accepted bins."""
+    from simulation.engine import FuelInterpolator
+    from simulation.maps import read_vmap
+
+    clean = pl.read_parquet(folder / "outliers" / "clean.parquet").filter(~pl.col("rejected"))
+    n, t = clean["engine_speed_rpm"].to_numpy(), clean["torque_nm"].to_numpy()
+    ours = FuelInterpolator(read_vmap(folder / "maps" / "engine.vmap"))(n, t)
+    truth = FuelInterpolator(read_vmap(truth_vmap))(n, t)
+    keep = truth > 0
+    return float(np.median(np.abs(ours[keep] - truth[keep]) / truth[keep]) * 100)
+
+
+def test_vehicle_and_series_maps_against_truth(fleet_runs, fleet_dir, whole_city_b):
+    """Each vehicle's map as accurate as a single-recording run (city-b's busmap run), and
+    each series map close to its buses' maps."""
+    from simulation.engine import FuelInterpolator
+    from simulation.maps import read_vmap
+
+    out = fleet_runs[0]
+    scratch = fleet_dir[2]
+    truth = {"city12": scratch / "city-b-0" / "truth.vmap",
+             "artic18": scratch / "artic-a-0" / "truth.vmap"}
+    single = _map_error_pct(whole_city_b, truth["city12"])
+    errors = {v: _map_error_pct(out / v, truth[bus]) for v, (bus, _) in FLEET.items()}
+    series = {s: _map_error_pct(out / "series" / s, truth[s]) for s in truth}
+    print("single-recording", single, "vehicles", errors, "series", series)
+    for v, err in errors.items():
+        assert err <= max(1.5 * single, 1.5), (v, err, single)
+    for s, err in series.items():
+        assert err <= max(1.5 * single, 1.5), (s, err, single)
+        smap = FuelInterpolator(read_vmap(out / "series" / s / "maps" / "engine.vmap"))
+        for v, (bus, _) in FLEET.items():
+            if bus != s:
+                continue
+            clean = pl.read_parquet(out / v / "outliers" / "clean.parquet").filter(~pl.col("rejected"))
+            n, t = clean["engine_speed_rpm"].to_numpy(), clean["torque_nm"].to_numpy()
+            vmap = FuelInterpolator(read_vmap(out / v / "maps" / "engine.vmap"))(n, t)
+            rel = np.abs(smap(n, t) - vmap) / np.maximum(vmap, 1.0)
+            assert np.median(rel) < 0.02, (s, v, np.median(rel))
+
+
+def test_worker_killed_mid_run(fleet_dir, fleet_runs, client, settings):
+    """One of the two worker processes killed while files are processed: its tasks run
+    elsewhere, every file's statistics equal the undisturbed run's, the report says so."""
+    import signal
+
+    from identification.fleet import run_fleet
+
+    base, root, _ = fleet_dir
+    out = base / "killed"
+    killed = []
+
+    def kill_one(line: str) -> None:
+        if killed or "files 1/" not in line:
+            return
+        busy = {w: keys for w, keys in client.processing().items() if keys}
+        pids = client.run(os.getpid)
+        victim = next(iter(busy), None) or next(iter(pids))
+        os.kill(pids[victim], signal.SIGKILL)
+        killed.append(victim)
+
+    report = run_fleet(root, out, client, settings, groups=False, progress=kill_one)
+    assert killed
+    assert report["files"]["failed"] == 0 and report["files"]["processed"] == report["files"]["total"]
+    assert report["retried"], "the report names the retried files"
+    assert all(r["attempts"] >= 2 for r in report["retried"])
+    undisturbed = json.loads((fleet_runs[0] / "manifest.json").read_text())["files"]
+    again = json.loads((out / "manifest.json").read_text())["files"]
+    assert set(again) == set(undisturbed)
+    for rel, r in again.items():
+        assert r["sha256"] == undisturbed[rel]["sha256"] and r["frames"] == undisturbed[rel]["frames"]
+        a = pl.read_parquet(out / r["part"] / "points" / "bins.parquet")
+        b = pl.read_parquet(fleet_runs[0] / undisturbed[rel]["part"] / "points" / "bins.parquet")
+        assert a.equals(b), rel
+
+
+def test_corrupt_and_truncated_files_are_reported(fleet_dir, client, settings):
+    from identification.fleet import run_fleet
+
+    base, root, _ = fleet_dir
+    bad = base / "bad"
+    (bad / "city-a").mkdir(parents=True)
+    good = root / "city-a" / "day0.mcap"
+    shutil.copy(good, bad / "city-a" / "day0.mcap")
+    rng = np.random.default_rng(1)
+    (bad / "city-a" / "junk.mcap").write_bytes(rng.integers(0, 256, 5000, dtype=np.uint8).tobytes())
+    data = (root / "artic-a" / "day0.mcap").read_bytes()
+    (bad / "city-a" / "cut.mcap").write_bytes(data[: len(data) // 2])
+    (bad / "city-a" / "empty.mcap").write_bytes(b"")
+    report = run_fleet(bad, base / "bad-out", client, settings, groups=False,
+                       progress=lambda line: None)
+    failed = {f["file"]: f["reason"] for f in report["failed"]}
+    assert set(failed) == {"city-a/junk.mcap", "city-a/empty.mcap"}, failed
+    assert all(name.split("/")[-1] in why for name, why in failed.items()), failed
+    notes = {n["file"]: n["note"] for n in report["notes"]}
+    assert "city-a/cut.mcap" in notes and "truncated" in notes["city-a/cut.mcap"], notes
+    assert report["files"]["ok"] + report["files"]["partial"] == 2
+    assert report["vehicles"] == {"city-a": 1, "artic-a": 1}
+    on_disk = json.loads((base / "bad-out" / "fleet.json").read_text())
+    assert on_disk["failed"] == report["failed"]
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    res = busmap("fleet", tmp_path / "nowhere", "-o", tmp_path / "o", check=False)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "nowhere" in res.stderr and "not a folder" in res.stderr
+    (tmp_path / "empty").mkdir()
+    res = busmap("fleet", tmp_path / "empty", "-o", tmp_path / "o", "--workers", "1", check=False)
+    assert res.returncode == 2 and "no recording" in res.stderr, res.stderr[-500:]
