@@ -128,6 +128,11 @@ bench: $(STAMP)
 sample: $(STAMP)
 	$(BUSMAP) synth --no-log -o recordings/sample
 
+# the hybrid study (pipeline.toml [simulation.study.hybrid]): DP sweep + ECMS into $(OUT)/hybrid
+.PHONY: study-hybrid
+study-hybrid: $(STAMP)
+	$(BUSMAP) study hybrid -o $(OUT)/hybrid
+
 # --- the test VM: a kernel with vcan under qemu (tests/vm/vm.py, docs/vm.md) --------------
 # make vm-run CMD='ip -d link show vcan0'   runs CMD in the repository inside the VM, with
 # vcan0 and vcan1 up; prints its output and exits with its exit code.

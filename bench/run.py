@@ -10,6 +10,7 @@ sys.path.insert(0, str(REPO))
 
 from acquisition.settings import Settings  # noqa: E402
 from bench import bench_decode, bench_foxglove, bench_fuelmap, bench_identify, bench_logger, bench_mcap, bench_sim  # noqa: E402
+from bench import bench_hybrid  # noqa: E402
 from bench.common import save  # noqa: E402
 
 
@@ -23,6 +24,7 @@ def main() -> int:
         "identify": bench_identify.run(settings.get("bench.identify_minutes"), settings.get("bench.identify_padded_frames")),
         "foxglove": bench_foxglove.run(settings.get("bench.foxglove_minutes")),
         "fuelmap": bench_fuelmap.run(settings),
+        "hybrid": bench_hybrid.run(settings.get("simulation.study.hybrid.minutes")),
     }
     for name, result in results.items():
         path = save(name, result)

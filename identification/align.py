@@ -433,7 +433,13 @@ def align(folder: str | Path, cfg: dict, assumed: dict) -> Aligned:
         not_identified.append({"what": "engine torques in N m",
                                "why": "no EC1 (PGN 65251) reference torque and no "
                                       "fallback_reference_torque_nm in pipeline.toml"})
-    derived = derive(cols, ref["value"], cfg, assumed)
+    friction = FrictionCurve(cfg["friction_bin_rpm"], cfg["friction_degree"],
+                             cfg["friction_min_samples"])
+    if ref["value"]:
+        raw_friction = (cols["friction_torque_pct"] - np.nan_to_num(cols["parasitic_loss_pct"])) \
+            * ref["value"] / 100.0
+        friction.fit(cols["engine_speed_rpm"], raw_friction)
+    derived = derive(cols, ref["value"], cfg, assumed, friction)
     cols.update(derived)
 
     fuel_lag = {"delay_s": None, "dead_time_s": None, "time_constant_s": None,
@@ -477,7 +483,7 @@ def align(folder: str | Path, cfg: dict, assumed: dict) -> Aligned:
               "frames_used": {m: series[m].height for m in series}}
     identified = {"reference_torque_nm": ref, "ec1": ec1,
                   "engine_inertia_kg_m2": (ec1 or {}).get("engine_moment_of_inertia_kgm2"),
-                  "fuel_lag": fuel_lag, "sources": sources, "missing_messages": missing,
+                  "fuel_lag": fuel_lag, "friction": friction.summary(), "sources": sources, "missing_messages": missing,
                   "time_span_s": [t_start, t_end], "dt_s": dt}
     status = "ok"
     if "EEC1" not in series:
@@ -512,20 +518,83 @@ def reference_torque(ec1: pl.DataFrame | None, cfg: dict) -> tuple[dict, dict | 
     return {"value": ref, "source": "EC1 SPN 544"}, ec1_info
 
 
-def derive(cols: dict[str, np.ndarray], ref_nm: float | None, cfg: dict, assumed: dict) -> dict:
+@dataclass
+class FrictionCurve:
+    """The bare engine's friction torque over speed, T_f(n) = a + b s + c s², s = n/1000 rpm
+    (the Chen–Flynn friction mean effective pressure, Heywood, *Internal Combustion Engine
+    Fundamentals*, 2nd ed., §13.5), fitted to (SPN 514 − SPN 2978) × SPN 544.
+
+    Why a fit and not the samples: both SPNs come in steps of 1 % of the reference torque
+    (13 N m on a 1300 N m engine) and the parasitic load SPN 2978 barely moves, so their
+    rounding does not average out where the engine dwells (idle): sample by sample the bare
+    torque would be off by up to a step there. Friction is a smooth function of speed, so
+    the mean friction of each speed bin (every bin weighted alike, so that the hours at idle
+    do not outweigh the rest) is fitted by least squares; the rounding errors of the bins,
+    different at every speed, average out in the curve.
+    """
+
+    bin_rpm: float
+    degree: int
+    min_samples: int
+    coef_: np.ndarray | None = field(default=None, init=False)
+    speed_range_rpm_: tuple[float, float] | None = field(default=None, init=False)
+    bins_: int = field(default=0, init=False)
+    rms_residual_nm_: float = field(default=math.nan, init=False)
+
+    def fit(self, speed_rpm: np.ndarray, friction_nm: np.ndarray) -> "FrictionCurve":
+        ok = np.isfinite(speed_rpm) & np.isfinite(friction_nm) & (speed_rpm > 0)
+        k = np.floor(speed_rpm[ok] / self.bin_rpm).astype(np.int64)
+        if len(k) == 0:
+            return self
+        keys, inv, counts = np.unique(k, return_inverse=True, return_counts=True)
+        mean_n = np.bincount(inv, speed_rpm[ok]) / counts
+        mean_f = np.bincount(inv, friction_nm[ok]) / counts
+        use = counts >= self.min_samples
+        if use.sum() <= self.degree:
+            return self
+        s = mean_n[use] / 1000.0
+        self.coef_ = np.polyfit(s, mean_f[use], self.degree)
+        self.speed_range_rpm_ = (float(mean_n[use].min()), float(mean_n[use].max()))
+        self.bins_ = int(use.sum())
+        self.rms_residual_nm_ = float(np.sqrt(np.mean((np.polyval(self.coef_, s) - mean_f[use]) ** 2)))
+        return self
+
+    def predict(self, speed_rpm: np.ndarray) -> np.ndarray:
+        """Friction torque, N m (positive), at ``speed_rpm``; NaN before a fit."""
+        if self.coef_ is None:
+            return np.full(np.shape(speed_rpm), np.nan)
+        return np.polyval(self.coef_, np.asarray(speed_rpm, float) / 1000.0)
+
+    def summary(self) -> dict:
+        return {"form": "T_f = a s^2 + b s + c, s = n/1000 rpm" if self.degree == 2
+                else f"polynomial of degree {self.degree} in s = n/1000 rpm",
+                "coefficients_nm": None if self.coef_ is None else [round(float(c), 4) for c in self.coef_],
+                "speed_range_rpm": self.speed_range_rpm_, "bins": self.bins_,
+                "rms_residual_nm": None if self.coef_ is None else round(self.rms_residual_nm_, 3),
+                "source": "EEC3 SPN 514 - SPN 2978, x EC1 SPN 544, per speed bin"}
+
+
+def derive(cols: dict[str, np.ndarray], ref_nm: float | None, cfg: dict, assumed: dict,
+           friction: FrictionCurve | None = None) -> dict:
     """Derived channels (docs/identification.md): torques in N m from the % of SPN 544,
-    power, speed ratios and acceleration. NaN where an input is."""
+    power, speed ratios and acceleration. NaN where an input is. With a fitted
+    ``friction`` curve the bare engine's torque is indicated − T_f(n) (see
+    :class:`FrictionCurve`); without one, the samples' own SPN 514 − SPN 2978."""
     n = len(cols["time_s"])
     ref = np.full(n, ref_nm if ref_nm else np.nan)
     act, fric = cols["actual_torque_pct"], cols["friction_torque_pct"]
     para = np.where(np.isfinite(fric) & ~np.isfinite(cols["parasitic_loss_pct"]), 0.0,
                     cols["parasitic_loss_pct"])
+    friction_nm = (fric - para) * ref / 100.0
+    if friction is not None and friction.coef_ is not None:
+        friction_nm = np.where(np.isfinite(fric), friction.predict(cols["engine_speed_rpm"]), np.nan)
+    indicated = act * ref / 100.0
     out = {"reference_torque_nm": ref,
-           "engine_indicated_torque_nm": act * ref / 100.0,
+           "engine_indicated_torque_nm": indicated,
            "engine_brake_torque_nm": (act - fric) * ref / 100.0,
            "engine_parasitic_torque_nm": para * ref / 100.0,
-           "engine_map_torque_nm": (act - fric + para) * ref / 100.0,
-           "engine_friction_torque_nm": (fric - para) * ref / 100.0}
+           "engine_map_torque_nm": indicated - friction_nm,
+           "engine_friction_torque_nm": friction_nm}
     omega = cols["engine_speed_rpm"] * 2 * math.pi / 60
     out["engine_power_kw"] = out["engine_brake_torque_nm"] * omega / 1000.0
     eng, inp, outp = cols["engine_speed_rpm"], cols["input_shaft_speed_rpm"], cols["output_shaft_speed_rpm"]

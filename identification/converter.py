@@ -73,8 +73,10 @@ def read_driveline(folder: str | Path) -> dict:
         raise InputError(f"not a driveline.json: {err}", path=path) from None
 
 
-def signals(df: pl.DataFrame, meta: dict, driveline: dict, cfg: dict, assumed: dict) -> dict:
-    """The per-sample quantities of the method (arrays), smoothed over ``window_s``."""
+def signals(df: pl.DataFrame, meta: dict, driveline: dict, cfg: dict, assumed: dict,
+            lead_s: float = 0.0, accel_lag_s: float = 0.0) -> dict:
+    """The per-sample quantities of the method (arrays), smoothed over ``window_s``;
+    J dω/dt taken ``lead_s`` earlier than the torque (see :func:`speed_lead`)."""
     t = col(df, "time_s")
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.1
     # The turbine torque comes from the acceleration, a slope over window_s: the pump side
@@ -89,6 +91,8 @@ def signals(df: pl.DataFrame, meta: dict, driveline: dict, cfg: dict, assumed: d
         inertia, inertia_source = assumed["engine_inertia_kg_m2"], \
             "assumed: pipeline.toml [identification.assumed] engine_inertia_kg_m2"
     omega = col(df, "engine_speed_rpm") * RAD_S_PER_RPM
+    if lead_s:
+        omega = np.interp(t - lead_s, t, omega)
     domega, domega_p = centred_slope(omega, t, w), centred_slope(omega, t, wp)
     brake = centred_mean(col(df, "engine_brake_torque_nm"), w)
     brake_p = centred_mean(col(df, "engine_brake_torque_nm"), wp)
@@ -117,24 +121,68 @@ def signals(df: pl.DataFrame, meta: dict, driveline: dict, cfg: dict, assumed: d
             "pump_instant_nm": brake_p - inertia * domega_p,
             "gear": gear, "i_g": i_g, "k_m": driveline.get("wheel_radius_over_axle_ratio_m"),
             "lock": col(df, "lockup_engaged"), "v": col(df, "vehicle_speed_m_per_s"),
-            "a": col(df, "acceleration_m_per_s2"), "m": mass,
+            "a": np.interp(t + accel_lag_s, t, col(df, "acceleration_m_per_s2")), "m": mass,
+            "jerk": centred_slope(col(df, "acceleration_m_per_s2"), t, w),
             "sin_theta": np.sin(np.radians(pitch)), "braking": braking, "shifting": shifting,
             "pedal": col(df, "accelerator_pedal_pct"),
             "sources": {"engine_inertia_kg_m2": inertia, "inertia_source": inertia_source,
                         "mass": mass_source, "grade": grade_source}}
 
 
+def mp1000_scatter(pts: pl.DataFrame, cfg: dict) -> float:
+    """Median |ln MP1000 − its ν-bin median| of converter points: the capacity's scatter."""
+    nu, mp = pts["speed_ratio"].to_numpy(), pts["mp1000_nm"].to_numpy()
+    k = np.floor(nu / cfg["speed_ratio_bin"]).astype(int)
+    ok = np.isfinite(mp) & (mp > 0)
+    dev = [np.log(mp[sel]) - np.median(np.log(mp[sel])) for b in np.unique(k)
+           if (sel := ok & (k == b)).sum() >= cfg["min_bin_samples"]]
+    return float(np.median(np.abs(np.concatenate(dev)))) if dev else float("nan")
+
+
+def speed_lead(df: pl.DataFrame, meta: dict, driveline: dict, cfg: dict, assumed: dict,
+               model: "ForceBalance") -> dict:
+    """The time by which the engine's torque (EEC1 SPN 513) refers to an earlier speed slope
+    than the centred derivative of SPN 190 at its own sample, s, identified from the data.
+
+    J1939-71 does not say at which instant within a frame period an ECU computes its torque
+    against the speed it sends, nor over which interval a model integrates (an implicit
+    step makes the torque of sample i the cause of the slope over [t_i−Δt, t_i]: a lead of
+    Δt/2). Where the engine's acceleration changes quickly (the flare of a pull-away, the
+    speed drop after a shift) a wrong instant biases T_pump = T_brake − J dω/dt by J ω̈ δ.
+    The lead is the one in ±``max_speed_lead_s`` (every ``speed_lead_step_s``) that makes
+    MP1000 = T_pump/(n/1000)² — a function of ν alone (VDI 2153) — scatter least over the
+    same samples (those usable at no lead)."""
+    base = converter_points(signals(df, meta, driveline, cfg, assumed), model, cfg,
+                            keep_index=True)[0]
+    index = base["index"].to_numpy()
+    leads = np.arange(-cfg["max_speed_lead_s"], cfg["max_speed_lead_s"] + 1e-9,
+                      cfg["speed_lead_step_s"])
+    scatter = []
+    for lead in leads:
+        s = signals(df, meta, driveline, cfg, assumed, lead_s=float(lead))
+        mp = s["pump_instant_nm"][index] / (s["n_p"][index] / 1000.0) ** 2
+        scatter.append(mp1000_scatter(base.with_columns(mp1000_nm=pl.Series(mp)), cfg))
+    scatter = np.array(scatter)
+    if not np.isfinite(scatter).any():
+        return {"lead_s": 0.0, "method": "none: no open-converter samples to identify it"}
+    best = int(np.nanargmin(scatter))
+    return {"lead_s": round(float(leads[best]), 6), "scatter_at_lead": float(scatter[best]),
+            "scatter_at_zero": float(scatter[np.argmin(np.abs(leads))]), "samples": len(index),
+            "method": "least median |ln MP1000 − bin median| over the lead grid"}
+
+
 def _regressors(s: dict) -> np.ndarray:
-    """[m a, m g sin θ, m g, v²]: the road-load terms, N (and m²/s² for the drag)."""
+    """[m a, m g sin θ, m g, v², m da/dt]: the road-load terms, N (m²/s² for the drag), and
+    the acceleration's time skew: m a(t + τ) ≈ m a + τ m da/dt."""
     return np.column_stack([s["m"] * s["a"], s["m"] * G_M_PER_S2 * s["sin_theta"],
-                            s["m"] * G_M_PER_S2, s["v"] ** 2])
+                            s["m"] * G_M_PER_S2, s["v"] ** 2, s["m"] * s["jerk"]])
 
 
 class ForceBalance:
     """Wheel-force model T_turbine · i_g / (r/i_axle) = s_g · X·c, fitted where the converter
     is locked (scikit-learn-like: ``fit``, ``predict``; learned ``coef_``, ``gear_scale_``)."""
 
-    NAMES = ("(1+e)/eta", "1/eta", "f/eta", "0.5 rho CdA/eta")
+    NAMES = ("(1+e)/eta", "1/eta", "f/eta", "0.5 rho CdA/eta", "(1+e)/eta x tau_s")
 
     def __init__(self, min_samples: int) -> None:
         self.min_samples = min_samples
@@ -179,8 +227,10 @@ def calibrate(s: dict, cfg: dict) -> tuple[ForceBalance | None, dict]:
     return model, counts
 
 
-def converter_points(s: dict, model: ForceBalance, cfg: dict) -> tuple[pl.DataFrame, dict]:
-    """One row per usable open-converter sample: ν, T_pump, T_turbine, μ, MP1000."""
+def converter_points(s: dict, model: ForceBalance, cfg: dict, keep_index: bool = False
+                     ) -> tuple[pl.DataFrame, dict]:
+    """One row per usable open-converter sample: ν, T_pump, T_turbine, μ, MP1000 (and the
+    sample's row in aligned.parquet as ``index`` with ``keep_index``)."""
     open_ = (s["lock"] == 0) & (s["gear"] >= 1) & np.isfinite(s["i_g"])
     # Each step keeps what the one before kept and passed its test; the rejections counted
     # under the step's name.
@@ -197,8 +247,10 @@ def converter_points(s: dict, model: ForceBalance, cfg: dict) -> tuple[pl.DataFr
         counts["rejected_" + name] = int((kept & ~ok).sum())
         kept &= ok
     x = _regressors(s)
-    t_turb = model.predict(np.nan_to_num(x), s["gear"]) * s["k_m"] / s["i_g"]
-    use = kept & np.isfinite(t_turb) & np.isfinite(s["pump_nm"])
+    t_turb = model.predict(np.nan_to_num(x), s["gear"]) * (s["k_m"] or np.nan) / s["i_g"]
+    use = kept & np.isfinite(s["pump_nm"])
+    if np.isfinite(model.coef_).all():  # without a force balance MP1000 is still measured
+        use &= np.isfinite(t_turb)
     counts["rejected_no_turbine_torque"] = int((kept & ~use).sum())
     counts["used"] = int(use.sum())
     pts = pl.DataFrame({
@@ -207,6 +259,8 @@ def converter_points(s: dict, model: ForceBalance, cfg: dict) -> tuple[pl.DataFr
         "pump_torque_nm": s["pump_nm"][use], "turbine_torque_nm": t_turb[use],
         "torque_ratio": t_turb[use] / s["pump_nm"][use],
         "mp1000_nm": s["pump_instant_nm"][use] / (s["n_p"][use] / 1000.0) ** 2})
+    if keep_index:
+        pts = pts.with_columns(index=pl.Series(np.flatnonzero(use)))
     return pts, counts
 
 
@@ -298,14 +352,17 @@ def _identify(df, meta, driveline, cfg, assumed, out, ident, nid, counts) -> Non
     if model is None:
         # MP1000 needs no turbine torque: a unit model keeps the code path, μ is dropped.
         model = ForceBalance(1)
-        model.coef_, model.gear_scale_ = np.full(4, np.nan), {1: 1.0}
-        s["k_m"] = s["k_m"] or 1.0
+        model.coef_, model.gear_scale_ = np.full(5, np.nan), {1: 1.0}
     else:
         ident["force_balance"] = {
             "coefficients": dict(zip(ForceBalance.NAMES, model.coef_.tolist())),
             "gear_scale": model.gear_scale_, "n": model.n_,
             "median_abs_residual_n": model.residual_n_,
             "method": "robust least squares (Huber) on locked-converter phases"}
+    lead = speed_lead(df, meta, driveline, cfg, assumed, model)
+    ident["speed_lead"] = lead
+    if lead["lead_s"]:
+        s = signals(df, meta, driveline, cfg, assumed, lead_s=lead["lead_s"])
     pts, counts["points"] = converter_points(s, model, cfg)
     pts.write_parquet(out / "points.parquet")
     binned = bin_points(pts, cfg)

@@ -101,7 +101,7 @@ def _stage_parser():
     return _PARSER
 
 
-def process_file(path: str, out: str, config: str) -> dict:
+def process_file(path: str, out: str, config: str, settings_key: str = "") -> dict:
     """Decode, align and bin one recording into ``OUT/parts/<id>`` and the dataset.
 
     Returns the small summary the scheduler keeps: ``status`` (``ok``, ``partial``: some
@@ -116,7 +116,7 @@ def process_file(path: str, out: str, config: str) -> dict:
     try:
         st = os.stat(path)
         result.update(size=st.st_size, mtime_ns=st.st_mtime_ns)
-        result.update(_process(Path(path), out_p, config))
+        result.update(_process(Path(path), out_p, config, settings_key))
     except BusmapError as exc:
         result["reason"] = str(exc)
     except OSError:
@@ -127,7 +127,7 @@ def process_file(path: str, out: str, config: str) -> dict:
     return result
 
 
-def _process(path: Path, out: Path, config: str) -> dict:
+def _process(path: Path, out: Path, config: str, settings_key: str) -> dict:
     from acquisition.mcap_format import read_metadata, sha256_file, summarize
     from identification.run import STAGES, run_stage
 
@@ -135,8 +135,9 @@ def _process(path: Path, out: Path, config: str) -> dict:
     fid = sha[:16]
     part = out / "parts" / fid
     done = part / "result.json"
-    if done.is_file():  # the same content under another name, or a retried task
-        return {**json.loads(done.read_text()), "reused": True}
+    old = _read_json(done)
+    if old and old.get("settings_key") == settings_key:  # same content elsewhere, or a retry
+        return {**old, "reused": True}
     vehicle = vehicle_of(read_metadata(path))
     if vehicle is None:
         raise InputError("no vehicle in the recording's metadata (busmap.recording vehicle)",
@@ -168,6 +169,7 @@ def _process(path: Path, out: Path, config: str) -> dict:
     aligned = _read_json(part / "aligned.json")
     ok = all(s["status"] in ("ok", "partial") for s in stages.values()) and len(stages) == 3
     result = {"status": "ok" if ok else "partial", "id": fid, "sha256": sha,
+              "settings_key": settings_key,
               "vehicle": vehicle, "date": date, "frames": int(summary["frames"]),
               "start_ns": info["start_ns"], "end_ns": info["end_ns"], "stages": stages,
               "notes": notes, "tables": tables, "part": f"parts/{fid}",
@@ -315,11 +317,26 @@ def merge_decode_summaries(summaries: list[dict], inputs: list[str]) -> dict:
     return out
 
 
+def settings_hash(settings, stages) -> str:
+    """The settings ``stages`` read (identification.run.settings_of), hashed: a change of
+    another section of pipeline.toml does not redo a file or a group."""
+    from identification.run import settings_of
+
+    used = {s: settings_of(settings, s) for s in stages}
+    used["fleet"] = {"max_aligned_rows": settings.get("fleet.max_aligned_rows")}
+    text = json.dumps(used, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 def group_signature(members: list[dict], config: str) -> str:
+    from acquisition.settings import Settings
+
+    settings = Settings.load(config)
+    stages = [s for s in settings.get("identification.stages") if s not in FILE_STAGES]
     h = hashlib.sha256()
     for fid in sorted(m["id"] for m in members):
         h.update(fid.encode())
-    h.update(Path(config).read_bytes())
+    h.update(settings_hash(settings, ["points", *stages]).encode())
     return h.hexdigest()[:16]
 
 
@@ -469,15 +486,17 @@ def load_manifest(out: Path) -> dict:
     return doc
 
 
-def plan(files: list[Path], root: Path, manifest: dict, out: Path) -> tuple[list, dict]:
+def plan(files: list[Path], root: Path, manifest: dict, out: Path,
+         file_settings: str) -> tuple[list, dict]:
     """Which files must be (re)processed and which results can be reused: unchanged size
-    and mtime and a part on disk."""
+    and mtime, the map step's settings unchanged, and a part on disk."""
     todo, reuse = [], {}
     for f in files:
         rel = str(f.relative_to(root))
         old = manifest["files"].get(rel)
         st = f.stat()
         if (old and old.get("size") == st.st_size and old.get("mtime_ns") == st.st_mtime_ns
+                and manifest.get("file_settings") == file_settings
                 and (old.get("status") == "failed"
                      or (out / old.get("part", "-") / "result.json").is_file())):
             reuse[rel] = old
@@ -500,7 +519,8 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
     if not files:
         raise InputError(f"no recording matching {cfg['pattern']}", path=root)
     manifest = load_manifest(out)
-    todo, reused = plan(files, root, manifest, out)
+    file_settings = settings_hash(settings, FILE_STAGES)
+    todo, reused = plan(files, root, manifest, out, file_settings)
     for f in todo:  # attempts of this run only
         shutil.rmtree(out / "attempts" / path_key(f), ignore_errors=True)
     dashboard = getattr(client, "dashboard_link", None)
@@ -512,7 +532,8 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
     frames = 0
     t_map = time.perf_counter()
     futures = client.map(process_file, [str(f.resolve()) for f in todo], out=str(out.resolve()),
-                         config=config, retries=int(cfg["retries"]), pure=False,
+                         config=config, settings_key=file_settings,
+                         retries=int(cfg["retries"]), pure=False,
                          key=[f"busmap-file-{path_key(f)}-{time.time_ns()}" for f in todo])
     index = {fut.key: f for fut, f in zip(futures, todo)}
     for k, fut in enumerate(as_completed(futures), start=1):
@@ -525,7 +546,7 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
         progress(f"fleet: files {k}/{len(todo)}  {rate:,.0f} frames/s  {f.name}: "
                  f"{res['status']}" + (f" ({res.get('reason')})" if res.get("reason") else ""))
     map_s = time.perf_counter() - t_map
-    manifest = {"version": VERSION, "root": str(root), "files": {
+    manifest = {"version": VERSION, "root": str(root), "file_settings": file_settings, "files": {
         rel: {k: r.get(k) for k in ("path", "size", "mtime_ns", "sha256", "id", "vehicle", "date",
                                     "status", "reason", "part", "frames", "rows", "start_ns",
                                     "stages", "notes")}

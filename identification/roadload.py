@@ -20,8 +20,12 @@ Three estimates, each from other signals:
   The simulation is busmap's bus model (:func:`simulation.vehicle.simulate`, backward:
   the recorded speed imposed) with the identified bus (``OUT/bus.toml``: the maps, ratios,
   shift schedule, the auxiliaries the engine reports as a ``cycle_channel``), the grade of
-  ``road.parquet`` (else VDS pitch, else level) and the mass above. Solved by
-  :func:`scipy.optimize.least_squares` (trust-region reflective, bounds); covariance
+  ``road.parquet`` (else VDS pitch, else level) and the mass above. Each residual costs a
+  simulation of the whole drive and the fuel is close to linear in (f, k, w) (the map's
+  Willans line), so it is solved by bounded Gauss-Newton steps (each a
+  :func:`scipy.optimize.lsq_linear` with the bounds, on a forward-difference Jacobian:
+  ~4 simulations a step, where :func:`scipy.optimize.least_squares` took 30 without
+  converging on the ill-conditioned problem); covariance
   s² (JᵀJ)⁻¹ from its Jacobian, inflated by (1 + ρ₁)/(1 − ρ₁) for the lag-1
   autocorrelation ρ₁ of the residuals (cumulative residuals are far from independent;
   the AR(1) variance-inflation factor, e.g. Box, Jenkins & Reinsel, "Time Series
@@ -229,8 +233,10 @@ class CumulativeFuelFit:
 
     Parameters: ``dt_s`` simulation step; ``sample_s`` spacing of the cumulative-fuel
     residuals; ``lower``/``upper`` bounds of (f, k s/m, w s²/m²) (w's lower bound is also
-    held where the whole v² term m g w + ½ ρ Cd A would turn negative); ``max_nfev``,
-    ``diff_step`` of :func:`scipy.optimize.least_squares`; ``confidence`` of the intervals.
+    held where the whole v² term m g w + ½ ρ Cd A would turn negative); ``max_iterations``
+    Gauss-Newton steps at most, ``step`` the finite-difference step and ``tolerance`` the
+    step that ends the iteration (both in the scaled units f, k·10 m/s, w·(10 m/s)²);
+    ``confidence`` of the intervals.
 
     Learned: ``f_``, ``k_s_per_m_``, ``w_s2_per_m2_``, ``covariance_`` (3×3, in those
     units), ``ci_`` {name: [lo, hi]}, ``correlation_``, ``condition_number_``,
@@ -241,11 +247,12 @@ class CumulativeFuelFit:
 
     names = ("f", "k_s_per_m", "w_s2_per_m2")
 
-    def __init__(self, dt_s: float, sample_s: float, lower, upper, max_nfev: int,
-                 diff_step: float, confidence: float) -> None:
+    def __init__(self, dt_s: float, sample_s: float, lower, upper, max_iterations: int,
+                 step: float, tolerance: float, confidence: float) -> None:
         self.dt_s, self.sample_s = dt_s, sample_s
         self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)
-        self.max_nfev, self.diff_step, self.confidence = max_nfev, diff_step, confidence
+        self.max_iterations, self.step, self.tolerance = max_iterations, step, tolerance
+        self.confidence = confidence
 
     def _scale(self) -> np.ndarray:
         return np.array([1.0, SCALE_SPEED_M_PER_S, SCALE_SPEED_M_PER_S ** 2])
@@ -260,6 +267,17 @@ class CumulativeFuelFit:
         rate = sim["fuel_rate_g_per_h"].to_numpy() / 3600.0
         cum = np.concatenate([[0.0], np.cumsum(rate[:-1] * np.diff(t))])
         return np.interp(self.times_, t, cum)
+
+    def _jacobian(self, residuals, theta, resid, lo, hi) -> np.ndarray:
+        """Forward differences of absolute step ``step`` (scaled units), backward at an
+        upper bound."""
+        jac = np.empty((len(resid), 3))
+        for j in range(3):
+            h = self.step if theta[j] + self.step <= hi[j] else -self.step
+            probe = theta.copy()
+            probe[j] += h
+            jac[:, j] = (residuals(probe) - resid) / h
+        return jac
 
     def fit(self, bus, cycle, recorded_time_s: np.ndarray, recorded_cum_g: np.ndarray,
             x0) -> "CumulativeFuelFit":
@@ -280,22 +298,36 @@ class CumulativeFuelFit:
         def residuals(theta):
             return self._fuel(bus, cycle, theta) - self.recorded_
 
-        r0 = residuals(start)
-        self.initial_ = r0 + self.recorded_
-        sol = optimize.least_squares(residuals, start, bounds=(lo, hi), method="trf",
-                                     diff_step=self.diff_step, max_nfev=self.max_nfev,
-                                     x_scale=np.full(3, 0.005))
-        self.nfev_, self.success_, self.message_ = int(sol.nfev), bool(sol.success), sol.message
-        theta = sol.x
+        theta, resid = start, residuals(start)
+        self.initial_ = resid + self.recorded_
+        nfev, self.success_, self.message_ = 1, False, "iteration limit reached"
+        for _ in range(self.max_iterations):
+            jac = self._jacobian(residuals, theta, resid, lo, hi)
+            nfev += 3
+            # Fuel is close to linear in (f, k, w) (Willans line of the map): Gauss-Newton
+            # steps, each a bounded linear least-squares problem (scipy lsq_linear).
+            step = optimize.lsq_linear(jac, -resid, bounds=(lo - theta, hi - theta)).x
+            trial = theta + step
+            r_trial = residuals(trial)
+            nfev += 1
+            if r_trial @ r_trial >= resid @ resid:
+                self.success_, self.message_ = True, "no further decrease of the squared residuals"
+                break
+            theta, resid = trial, r_trial
+            if np.all(np.abs(step) <= self.tolerance):
+                self.success_, self.message_ = True, "step below tolerance"
+                break
+        self.jac_, self.nfev_ = jac, nfev
+        active = (np.isclose(theta, lo, rtol=0, atol=1e-12)
+                  | np.isclose(theta, hi, rtol=0, atol=1e-12))
         self.f_, self.k_s_per_m_, self.w_s2_per_m2_ = (float(v) for v in theta / scale)
-        resid = sol.fun
         self.simulated_ = resid + self.recorded_
         n, p = len(resid), 3
         rho = float(np.corrcoef(resid[:-1], resid[1:])[0, 1]) if n > 3 else 0.0
         rho = min(max(rho, 0.0), 0.999)
         self.autocorrelation_ = rho
         s2 = float(resid @ resid) / max(n - p, 1) * (1 + rho) / (1 - rho)
-        jac = sol.jac / scale  # d residual / d (f, k, w) in their own units
+        jac = self.jac_ * scale  # d residual / d (f, k, w) in their own units
         jtj = jac.T @ jac
         cov = s2 * np.linalg.pinv(jtj)
         self.covariance_ = cov
@@ -310,7 +342,7 @@ class CumulativeFuelFit:
         # Of the scaled problem: the spread of the curvature the data give each direction.
         d = np.sqrt(np.clip(np.diag(jtj), 1e-300, None))
         self.condition_number_ = float(np.linalg.cond(jtj / np.outer(d, d)))
-        self.active_bounds_ = [k for k, a in zip(self.names, sol.active_mask) if a]
+        self.active_bounds_ = [k for k, a in zip(self.names, active) if a]
         self.fuel_rms_g_ = float(np.sqrt(np.mean(resid ** 2)))
         self.fuel_final_diff_g_ = float(resid[-1])
         self.t_quantile_ = tq
@@ -550,7 +582,8 @@ def run_stage(out: str | Path, cfg: dict, assumed: dict, aligned: Path | None = 
     fit = CumulativeFuelFit(cfg["simulation_dt_s"], cfg["fuel_sample_s"],
                             [cfg["f_min"], cfg["k_min_s_per_m"], cfg["w_min_s2_per_m2"]],
                             [cfg["f_max"], cfg["k_max_s_per_m"], cfg["w_max_s2_per_m2"]],
-                            int(cfg["max_nfev"]), cfg["diff_step"], cfg["confidence"])
+                            int(cfg["max_iterations"]), cfg["jacobian_step"],
+                            cfg["step_tolerance"], cfg["confidence"])
     x0 = [float(assumed["rolling_resistance_f"]), float(assumed["k_s_per_m"]),
           float(assumed["w_s2_per_m2"])]
     fit.fit(bus, cycle, t - t[0], cum, x0)

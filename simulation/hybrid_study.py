@@ -122,7 +122,7 @@ class HybridProblem:
 
     def __init__(self, tables: ControlTables, bank: UltracapBank, dt_s: float) -> None:
         self.tables, self.bank, self.dt_s = tables, bank, dt_s
-        # Electrical power 0 wherever the motor idles: those steps need no bank solve.
+        # what the engine or motor cannot do is infeasible whatever the bank's state
         self._fuel = np.where(tables.feasible, tables.fuel_g, np.inf)
 
     @property
@@ -427,6 +427,7 @@ def plot_study(result: dict, folder: Path) -> dict[str, Path]:
             ax.axhspan(*PAPER_SAVING_RANGE_PCT, color="0.85", zorder=0, label="paper's range")
             ax.set_title(f"max UC current {lim}" + (" A" if lim != "unlimited" else ""))
             ax.set_xlabel("accusize (UC modules in series)")
+            ax.set_xticks(st["accusize"])
             ax.grid(alpha=0.3)
         axes[0][0].set_ylabel("DP fuel saving vs conventional, %")
         axes[0][-1].legend(fontsize=8)
@@ -450,6 +451,7 @@ def _plot_current_limit(plt, table, st, result, folder: Path) -> Path:
         ax.plot(rows["accusize"], rows["saving_pct"], "o-", label=f"{lim}" + (
             " A" if lim != "unlimited" else ""))
     ax.set_xlabel("accusize (UC modules in series)")
+    ax.set_xticks(st["accusize"])
     ax.set_ylabel("DP fuel saving, %")
     ax.set_title(f"Current limit effect (reductor {st['figure_reductor']:g}, "
                  f"motsize {st['figure_motsize']:g})")

@@ -654,6 +654,28 @@ def make_route(cycle_arg: str, minutes: float | None, seed: int, route_cfg: dict
     return straight_route(cycle, route_cfg)
 
 
+def passenger_load(cycle, max_passengers: int, kg_per_passenger: float, seed: int):
+    """Passengers per stop-to-stop segment: a random walk of the load (boarding and
+    alighting at every stop, ±max/4 per stop, within 0..max, starting half full); the mass
+    over the cycle's samples (kg, changing only while the bus stands) and the segments.
+    None when ``max_passengers`` is 0 (the bus's mass stays the bus file's)."""
+    if max_passengers <= 0:
+        return None
+    rng = np.random.default_rng([seed, 0x9A55])
+    stop = cycle.stop
+    # A new segment begins at each departure (a stop sample followed by a moving one).
+    starts = np.flatnonzero(stop[:-1] & ~stop[1:]) + 1
+    load = max_passengers // 2
+    counts = [load]
+    for _ in starts:
+        load = int(np.clip(load + rng.normal(0.0, max_passengers / 4.0), 0, max_passengers))
+        counts.append(load)
+    k = np.searchsorted(starts, np.arange(len(cycle)), side="right")
+    mass = np.asarray(counts, float)[k] * kg_per_passenger
+    return {"mass_kg": mass, "segment_count": counts,
+            "segment_start_s": [0.0] + cycle.time_s[starts].tolist()}
+
+
 def simulate_on_route(simulate_fn, bus, route: Route, *, mode: str, effects, seed: int,
                       tolerance: float, max_runs: int):
     """Simulate so that the grade the bus felt is the road's grade *where it was*.
@@ -676,7 +698,9 @@ def simulate_on_route(simulate_fn, bus, route: Route, *, mode: str, effects, see
         if mismatch <= tolerance or run == max_runs:
             return sim, summary, cycle, run, mismatch
         cycle = Cycle(t, np.interp(t, cycle.time_s, cycle.speed_m_per_s), road,
-                      np.interp(t, cycle.time_s, cycle.stop.astype(float)) > 0.5, cycle.name)
+                      np.interp(t, cycle.time_s, cycle.stop.astype(float)) > 0.5, cycle.name,
+                      channels={k: np.interp(t, cycle.time_s, v)
+                                for k, v in cycle.channels.items()})
     raise AssertionError("unreachable")
 
 
@@ -932,6 +956,13 @@ def generate(out_dir: Path, *, bus, cfg: dict, cycle_arg: str, minutes, seed: in
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     route = make_route(cycle_arg, minutes, seed, cfg["route"])
+    passengers = passenger_load(route.cycle, int(cfg["passengers_max"]),
+                                float(cfg["passenger_mass_kg"]), seed)
+    if passengers is not None:
+        from dataclasses import replace as _replace
+        from simulation.vehicle import PASSENGER_MASS_CHANNEL
+        route = _replace(route, cycle=_replace(route.cycle, channels={
+            **route.cycle.channels, PASSENGER_MASS_CHANNEL: passengers["mass_kg"]}))
     active = (set(bus.auxiliaries.enabled) | bus.effect_names if effects is None
               else set(effects))
     mode = cfg["mode"]
@@ -965,6 +996,12 @@ def generate(out_dir: Path, *, bus, cfg: dict, cycle_arg: str, minutes, seed: in
                         noise=noise, altitude_tolerance_m=cfg["altitude_tolerance_m"],
                         out_dir=out_dir, known_arg=known_arg)
     truth["route"].update({"grade_runs": runs, "grade_mismatch_max": mismatch})
+    if passengers is not None:
+        truth["passengers"] = {"max": int(cfg["passengers_max"]),
+                               "mass_per_passenger_kg": float(cfg["passenger_mass_kg"]),
+                               "segment_start_s": passengers["segment_start_s"],
+                               "segment_count": passengers["segment_count"],
+                               "mean_mass_kg": float(np.mean(passengers["mass_kg"]))}
     (out_dir / "truth.json").write_text(json.dumps(truth, indent=1) + "\n")
     log(f"{len(synthesis.frames):,} frames, {truth['totals']['fuel_l']:.2f} l over "
         f"{truth['totals']['distance_m'] / 1000:.2f} km -> {out_dir} "

@@ -42,6 +42,10 @@ def synth_command(sub) -> None:
                    help="what the engine controller knows of (in SPN 514/2978): 'all' (the "
                         "recording hides nothing), 'none', 'bus' (the bus file's), or a "
                         "comma-separated list of auxiliaries/effects; default [synth] known")
+    p.add_argument("--passengers", type=int, default=None, metavar="MAX",
+                   help="passengers boarding and alighting at every stop (0..MAX; the mass "
+                        "changes per stop-to-stop segment, VW reports it); default [synth] "
+                        "passengers_max")
     p.add_argument("--vehicle", default=None,
                    help="vehicle id in the recording's metadata (default [synth] vehicle)")
     p.add_argument("--start-ns", type=int, default=None, metavar="NS",
@@ -87,6 +91,10 @@ def run(args) -> int:
         cfg["vehicle"] = args.vehicle
     if args.start_ns is not None:
         cfg["start_ns"] = args.start_ns
+    if args.passengers is not None:
+        if args.passengers < 0:
+            raise BusmapError(f"--passengers must be 0 or more, not {args.passengers}")
+        cfg["passengers_max"] = args.passengers
     try:
         from simulation.vehicle import simulate
     except ImportError as err:

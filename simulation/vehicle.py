@@ -66,6 +66,9 @@ IDLE_EDGE_RPM = 12.0
 #: Fuel-grid resolution of the per-step lookup (feeds only the coolant model), rpm and N m.
 _GRID_RPM, _GRID_NM = 10.0, 5.0
 
+#: A cycle channel with the passengers' mass at each step (kg, added to the bus's mass in
+#: the road load: boarding and alighting at stops; busmap synth ``passengers_max``).
+PASSENGER_MASS_CHANNEL = "passenger_mass_kg"
 #: The auxiliaries in the order _Auxiliaries.step returns their powers.
 AUXILIARIES_ORDER = ("alternator", "fan", "aircon", "air_compressor", "steering")
 #: The result's columns in order (the contract; see :func:`simulate`).
@@ -321,6 +324,10 @@ def _forward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
     tcu = Tcu(gb, bus.shift)
     n_fl, t_fric_l, t_imax_l = tab.n, tab.t_fric, tab.t_ind_max
     known = bus.auxiliaries.known
+    # Passengers boarding and alighting at stops: the cycle's extra mass per step (kg).
+    extra = cycle.channels.get(PASSENGER_MASS_CHANNEL)
+    extra = np.nan_to_num(extra).tolist() if extra is not None else None
+    e_rot = road.rotating_mass_factor
 
     t = cycle.time_s
     steps = len(t)
@@ -358,6 +365,9 @@ def _forward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
     clamped = 0
     for i in range(steps):
         dt = dts[i]
+        if extra is not None:
+            mg = (m + extra[i]) * G_M_PER_S2
+            m_eff = (1.0 + e_rot) * (m + extra[i])
         f_grade = mg * math.sin(math.atan(grades[i]))
         f_roll = mg * (road.f + road.k_s_per_m * v + road.w_s2_per_m2 * v * v) if v > 0 else 0.0
         f_aero = aero_c * v * v
@@ -489,6 +499,10 @@ def _backward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
               driver_params: DriverParameters) -> tuple[dict, dict]:
     tab = _Tables(bus, "ambient" in on)
     eng, gb, road = bus.engine, bus.gearbox, bus.road
+    extra = cycle.channels.get(PASSENGER_MASS_CHANNEL)
+    if extra is not None:  # passengers: the road load of the mass at each step
+        import dataclasses
+        road = dataclasses.replace(road, mass_kg=road.mass_kg + np.nan_to_num(extra))
     rho = bus.ambient.air_density_kg_per_m3
     demand = kinematic_demand(cycle, road, rho)
     v = cycle.speed_m_per_s
@@ -713,7 +727,8 @@ def _finish(bus: BusParameters, cycle: Cycle, cols: dict, stats: dict, mode: str
         "coolant_temp_degc": c["coolant_temp_degc"],
         "ambient_temp_degc": np.full(len(t), bus.ambient.temperature_degc),
         "ambient_pressure_kpa": np.full(len(t), bus.ambient.pressure_kpa),
-        "mass_kg": np.full(len(t), bus.road.mass_kg),
+        "mass_kg": bus.road.mass_kg + np.nan_to_num(
+            cycle.channels.get(PASSENGER_MASS_CHANNEL, np.zeros(len(t)))),
         # beyond the contract: the terms of the energy balance and what the synth may use
         "target_speed_m_per_s": cycle.speed_m_per_s,
         **{k: c[k] for k in ("pump_torque_nm", "engine_inertia_torque_nm", "turbine_torque_nm",

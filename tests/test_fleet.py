@@ -22,13 +22,13 @@ DAY_NS = 86400 * 10**9
 
 #: vehicle: (truth bus, [(day, minutes, seed)]). Series by bus model (fleet.toml).
 FLEET = {
-    "city-a": ("city12", [(0, 6, 31), (1, 6, 32)]),
-    "city-b": ("city12", [(0, 10, 33)]),            # one day, logged as two rotated files
-    "artic-a": ("artic18", [(0, 6, 41), (1, 6, 42)]),
-    "artic-b": ("artic18", [(0, 6, 43), (2, 6, 44)]),
+    "city-a": ("city12", [(0, 5, 31), (1, 5, 32)]),
+    "city-b": ("city12", [(0, 8, 33)]),            # one day, logged as two rotated files
+    "artic-a": ("artic18", [(0, 5, 41), (1, 5, 42)]),
+    "artic-b": ("artic18", [(0, 5, 43), (2, 5, 44)]),
 }
 #: held back for the incremental run: city-a's third day
-LATE = ("city-a", "city12", 2, 6, 35)
+LATE = ("city-a", "city12", 2, 5, 35)
 
 
 def busmap(*args, check=True):

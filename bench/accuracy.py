@@ -1,0 +1,76 @@
+"""How close a `busmap run` folder comes to the truth of the `busmap synth` recording it
+was made from: the fuel map at the operating points the bus visited, beside a naive
+baseline, and the fuel-signal delay. Used by the end-to-end tests and by `make bench`.
+
+The truth side reads the synthetic bus's own files (truth.vmap, truth.json,
+truth_trace.parquet); the identified side only the run folder's files (maps/engine.vmap,
+fuelmap/fuelmap.json, outliers/clean.parquet, points/samples.parquet, aligned.json).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+from matplotlib.path import Path as Polygon
+from scipy.interpolate import griddata
+
+from acquisition.settings import SHIPPED, Settings
+from simulation.engine import FuelInterpolator
+from simulation.maps import read_map
+
+
+def visited_points(run: Path, truth: Path) -> tuple[np.ndarray, np.ndarray]:
+    """True (engine speed rpm, bare-engine torque N m) at the times of the run's steady
+    samples: where the bus really was when the pipeline used its data. Speeds a hair
+    under the map's lowest speed (an idle governor settling) are read at its edge, as the
+    bus model does."""
+    start_s = Settings.load(SHIPPED).get("synth.start_ns") / 1e9
+    trace = pl.read_parquet(truth / "truth_trace.parquet")
+    samples = pl.read_parquet(run / "points" / "samples.parquet")
+    t = trace["time_s"].to_numpy() + start_s
+    i = np.clip(np.searchsorted(t, samples["time_s"].to_numpy() - 1e-6), 0, len(t) - 1)
+    speed = trace["engine_speed_rpm"].to_numpy()[i]
+    torque = (trace["engine_indicated_torque_nm"] - trace["engine_friction_torque_nm"]).to_numpy()[i]
+    speed = np.maximum(speed, read_map(truth / "truth.vmap").speed_rpm.min())
+    return speed, torque
+
+
+def _errors_pct(estimate: np.ndarray, true: np.ndarray) -> dict:
+    err = np.abs(estimate - true) / true * 100.0
+    err = err[np.isfinite(err)]
+    return {"points": int(len(err)), "median_abs_pct": round(float(np.median(err)), 3),
+            "p95_abs_pct": round(float(np.percentile(err, 95)), 3),
+            "signed_median_pct": round(float(np.median((estimate - true) / true * 100.0)), 3)}
+
+
+def fuel_map_accuracy(run: Path, truth: Path) -> dict:
+    """Fuel map against the truth at the visited points inside the measured hull (and with
+    positive torque, where a relative error means something): busmap's map
+    (maps/engine.vmap) and the naive baseline — bin means of the accepted bins,
+    interpolated linearly by ``scipy.interpolate.griddata`` — side by side, and the ratio
+    baseline / busmap of each figure."""
+    run, truth = Path(run), Path(truth)
+    speed, torque = visited_points(run, truth)
+    hull = Polygon(np.array(json.loads((run / "fuelmap" / "fuelmap.json").read_text())
+                            ["identified"]["hull"]))
+    inside = hull.contains_points(np.c_[speed, torque]) & (torque > 0)
+    speed, torque = speed[inside], torque[inside]
+    true = FuelInterpolator(read_map(truth / "truth.vmap"))(speed, torque, outside="nearest")
+    ours = FuelInterpolator(read_map(run / "maps" / "engine.vmap"))(speed, torque, outside="nearest")
+    bins = pl.read_parquet(run / "outliers" / "clean.parquet").filter(~pl.col("rejected"))
+    base = griddata(np.c_[bins["engine_speed_rpm"], bins["torque_nm"]], bins["fuel_mean_g_per_h"],
+                    np.c_[speed, torque], method="linear")
+    result = {"busmap": _errors_pct(ours, true), "baseline": _errors_pct(base, true)}
+    result["baseline_points_outside_its_triangulation"] = int(np.isnan(base).sum())
+    result["ratio_baseline_over_busmap"] = {
+        k: round(result["baseline"][k] / max(result["busmap"][k], 1e-9), 2)
+        for k in ("median_abs_pct", "p95_abs_pct")}
+    return result
+
+
+def fuel_delay_error_s(run: Path, truth: Path) -> float:
+    """Estimated minus true mean delay of the LFE fuel-rate signal, s."""
+    found = json.loads((Path(run) / "aligned.json").read_text())["identified"]["fuel_lag"]["delay_s"]
+    return float(found) - float(json.loads((Path(truth) / "truth.json").read_text())["fuel_signal_delay_s"])
