@@ -51,6 +51,8 @@ tools:
 # stamp of the pipeline.toml sections it reads ($(OUT)/.settings/<stage>.json, rewritten
 # only when they change), so changing one setting reruns only what depends on it.
 RECORDING ?= $(SAMPLE)
+# DEM=dir: SRTM tiles for the road stage (without: the GPS altitude)
+DEM ?=
 SET := $(OUT)/.settings
 
 .PHONY: maps decode FORCE
@@ -88,7 +90,21 @@ $(OUT)/maps/maps.json: $(OUT)/fuelmap/fuelmap.json $(OUT)/torque/torque.json \
 		$(SET)/maps.json
 	$(BUSMAP) maps $(OUT)
 
+# road writes $(OUT)/road.parquet beside its folder; roadload sets bus.toml's road load
+$(OUT)/road/road.json: $(OUT)/aligned.parquet $(SET)/road.json
+	$(BUSMAP) road $(OUT)/aligned.parquet $(if $(DEM),--dem $(DEM)) \
+	  $(if $(filter %.mcap,$(RECORDING)),--recording $(RECORDING)) -o $(OUT)/road --quiet
+
+$(OUT)/roadload/roadload.json: $(OUT)/maps/maps.json $(OUT)/road/road.json $(OUT)/aligned.parquet \
+		$(SET)/roadload.json
+	$(BUSMAP) roadload $(OUT)
+
+$(OUT)/fuelmodel/fuelmodel.json: $(OUT)/aligned.parquet $(OUT)/road/road.json \
+		$(OUT)/roadload/roadload.json $(SET)/fuelmodel.json
+	$(BUSMAP) fuelmodel $(OUT)/aligned.parquet --road $(OUT)/road.parquet -o $(OUT)/fuelmodel --quiet
+
 $(OUT)/report.html: $(OUT)/maps/maps.json $(OUT)/points/points.json $(OUT)/outliers/outliers.json \
+		$(OUT)/road/road.json $(OUT)/roadload/roadload.json $(OUT)/fuelmodel/fuelmodel.json \
 		$(SET)/report.json
 	$(BUSMAP) report $(OUT)
 
@@ -100,15 +116,21 @@ maps: $(OUT)/report.html
 	@echo "report:   $(OUT)/report.html (figures: $(OUT)/run.json)"
 
 # the recording's own trace (speed, grade, mass), driven by the identified bus (OUT/bus.toml)
-$(DEMO)/trace.csv: $(DEMO)/decoded/summary.json | $(STAMP)
-	$(BUSMAP) cycle --from-recording $(DEMO)/decoded -o $@
+$(DEMO)/trace.csv: $(DEMO)/decoded/summary.json $(DEMO)/road/road.json | $(STAMP)
+	$(BUSMAP) cycle --from-recording $(DEMO)/decoded --road $(DEMO)/road.parquet -o $@
 
 $(DEMO)/simulated.parquet: $(DEMO)/trace.csv $(wildcard $(DEMO)/bus.toml) pipeline.toml | $(STAMP)
 	$(BUSMAP) simulate $(if $(wildcard $(DEMO)/bus.toml),--bus $(DEMO)/bus.toml) --cycle $(DEMO)/trace.csv -o $@
 
+# make gap RECORDING=path.mcap [OUT=dir]: where the identified bus and the recording disagree,
+# the missing effects named and added (OUT/gap_report.json, .html, OUT/bus_gap.toml)
+.PHONY: gap
+gap: $(OUT)/report.html
+	$(BUSMAP) gap $(RECORDING) -o $(OUT)
+
 # --- demo, tests, benchmarks ------------------------------------------------------------
 demo: $(STAMP)
-	@$(MAKE) --no-print-directory maps RECORDING=$(SAMPLE) OUT=$(DEMO)
+	@$(MAKE) --no-print-directory maps RECORDING=$(SAMPLE) OUT=$(DEMO) DEM=$(dir $(SAMPLE))
 	@$(MAKE) --no-print-directory $(DEMO)/simulated.parquet
 	@$(PY) -c "import json,sys; from identification.decode import format_summary; print(format_summary(json.load(open(sys.argv[1]))))" $(DEMO)/decoded/summary.json
 	@echo
@@ -118,6 +140,9 @@ demo: $(STAMP)
 	@echo "report:                          $(DEMO)/report.html (figures: $(DEMO)/run.json)"
 	@echo "recorded trace (speed, grade, mass): $(DEMO)/trace.csv"
 	@echo "identified bus on that trace:    $(DEMO)/simulated.parquet, $(DEMO)/simulated.summary.json"
+	@echo
+	@$(BUSMAP) gap $(SAMPLE) -o $(DEMO) --quiet
+	@echo "gap report:                      $(DEMO)/gap_report.html, $(DEMO)/gap_report.json, $(DEMO)/bus_gap.toml"
 
 test: $(STAMP) $(TOOLS)
 	$(PY) -m pytest -q

@@ -11,6 +11,7 @@ sys.path.insert(0, str(REPO))
 from acquisition.settings import Settings  # noqa: E402
 from bench import bench_decode, bench_foxglove, bench_fuelmap, bench_identify, bench_logger, bench_mcap, bench_sim  # noqa: E402
 from bench import bench_hybrid  # noqa: E402
+from bench import bench_gap  # noqa: E402
 from bench.common import save  # noqa: E402
 
 
@@ -25,6 +26,7 @@ def main() -> int:
         "foxglove": bench_foxglove.run(settings.get("bench.foxglove_minutes")),
         "fuelmap": bench_fuelmap.run(settings),
         "hybrid": bench_hybrid.run(settings.get("simulation.study.hybrid.minutes")),
+        "gap": bench_gap.run(settings.get("bench.gap_minutes")),
     }
     for name, result in results.items():
         path = save(name, result)

@@ -4,7 +4,8 @@ While the lockup clutch is open (ETC1 SPN 573 = 0) and a gear is engaged (VDI 21
 VECTO ``.vtcc`` form, :mod:`simulation.converter`):
 
     ν       = n_turbine / n_pump                 ETC1 SPN 161 / EEC1 SPN 190
-    T_pump  = T_brake − J dω/dt                  (SPN 513 − 514) × SPN 544, J from EC1 SPN 1794
+    T_pump  = T_brake − J dω/dt                  (SPN 513 − 514) × SPN 544, J from EC1 SPN 1794,
+                                                 dω/dt at the identified lead (speed_lead)
     MP1000  = T_pump / (n_pump / 1000)²
     μ       = T_turbine / T_pump
 
@@ -74,7 +75,7 @@ def read_driveline(folder: str | Path) -> dict:
 
 
 def signals(df: pl.DataFrame, meta: dict, driveline: dict, cfg: dict, assumed: dict,
-            lead_s: float = 0.0, accel_lag_s: float = 0.0) -> dict:
+            lead_s: float = 0.0) -> dict:
     """The per-sample quantities of the method (arrays), smoothed over ``window_s``;
     J dω/dt taken ``lead_s`` earlier than the torque (see :func:`speed_lead`)."""
     t = col(df, "time_s")
@@ -121,8 +122,7 @@ def signals(df: pl.DataFrame, meta: dict, driveline: dict, cfg: dict, assumed: d
             "pump_instant_nm": brake_p - inertia * domega_p,
             "gear": gear, "i_g": i_g, "k_m": driveline.get("wheel_radius_over_axle_ratio_m"),
             "lock": col(df, "lockup_engaged"), "v": col(df, "vehicle_speed_m_per_s"),
-            "a": np.interp(t + accel_lag_s, t, col(df, "acceleration_m_per_s2")), "m": mass,
-            "jerk": centred_slope(col(df, "acceleration_m_per_s2"), t, w),
+            "a": col(df, "acceleration_m_per_s2"), "m": mass,
             "sin_theta": np.sin(np.radians(pitch)), "braking": braking, "shifting": shifting,
             "pedal": col(df, "accelerator_pedal_pct"),
             "sources": {"engine_inertia_kg_m2": inertia, "inertia_source": inertia_source,
@@ -172,17 +172,16 @@ def speed_lead(df: pl.DataFrame, meta: dict, driveline: dict, cfg: dict, assumed
 
 
 def _regressors(s: dict) -> np.ndarray:
-    """[m a, m g sin θ, m g, v², m da/dt]: the road-load terms, N (m²/s² for the drag), and
-    the acceleration's time skew: m a(t + τ) ≈ m a + τ m da/dt."""
+    """[m a, m g sin θ, m g, v²]: the road-load terms, N (and m²/s² for the drag)."""
     return np.column_stack([s["m"] * s["a"], s["m"] * G_M_PER_S2 * s["sin_theta"],
-                            s["m"] * G_M_PER_S2, s["v"] ** 2, s["m"] * s["jerk"]])
+                            s["m"] * G_M_PER_S2, s["v"] ** 2])
 
 
 class ForceBalance:
     """Wheel-force model T_turbine · i_g / (r/i_axle) = s_g · X·c, fitted where the converter
     is locked (scikit-learn-like: ``fit``, ``predict``; learned ``coef_``, ``gear_scale_``)."""
 
-    NAMES = ("(1+e)/eta", "1/eta", "f/eta", "0.5 rho CdA/eta", "(1+e)/eta x tau_s")
+    NAMES = ("(1+e)/eta", "1/eta", "f/eta", "0.5 rho CdA/eta")
 
     def __init__(self, min_samples: int) -> None:
         self.min_samples = min_samples
@@ -352,7 +351,7 @@ def _identify(df, meta, driveline, cfg, assumed, out, ident, nid, counts) -> Non
     if model is None:
         # MP1000 needs no turbine torque: a unit model keeps the code path, μ is dropped.
         model = ForceBalance(1)
-        model.coef_, model.gear_scale_ = np.full(5, np.nan), {1: 1.0}
+        model.coef_, model.gear_scale_ = np.full(4, np.nan), {1: 1.0}
     else:
         ident["force_balance"] = {
             "coefficients": dict(zip(ForceBalance.NAMES, model.coef_.tolist())),

@@ -86,6 +86,28 @@ def road_grade_from_altitude(aligned_path: Path, dem: Path | None, settings) -> 
     return road["grade"].cast(pl.Float64).fill_null(0.0).to_numpy()
 
 
+def altitude_grade(t: np.ndarray, speed_m_per_s: np.ndarray, altitude_m: np.ndarray,
+                   smoothing_m: float, bin_m: float) -> np.ndarray:
+    """Road grade over time from a GPS/VDS altitude (SPN 580): the altitude averaged over
+    ``bin_m`` of wheel distance (CCVS SPN 84), smoothed by a Gaussian of ``smoothing_m``
+    (σ) over distance and differentiated, dz/ds (rise/run). GPS altitude errors are tens of
+    metres-long walks, so the length trades noise against the street's grade changes."""
+    dist = np.concatenate(([0.0], np.cumsum(0.5 * (speed_m_per_s[1:] + speed_m_per_s[:-1])
+                                            * np.diff(t))))
+    edges = np.arange(0.0, dist[-1] + bin_m, bin_m)
+    if edges.size < 3:
+        return np.zeros(t.size)
+    centre = 0.5 * (edges[1:] + edges[:-1])
+    idx = np.clip(np.digitize(dist, edges) - 1, 0, centre.size - 1)
+    count = np.bincount(idx, minlength=centre.size)
+    mean = np.bincount(idx, weights=altitude_m, minlength=centre.size) / np.maximum(count, 1)
+    z = np.interp(centre, centre[count > 0], mean[count > 0])
+    k = np.arange(-4 * smoothing_m, 4 * smoothing_m + bin_m, bin_m)
+    w = np.exp(-0.5 * (k / smoothing_m) ** 2)
+    zs = np.convolve(np.pad(z, k.size // 2, mode="edge"), w / w.sum(), mode="valid")
+    return np.interp(dist, centre, np.gradient(zs, bin_m))
+
+
 def build_drive(out: Path, cfg: dict, settings, dem: Path | None = None) -> Drive:
     """The recorded drive of ``OUT/aligned.parquet`` as a :class:`~simulation.cycles.Cycle`
     with its measured channels (see the module docstring)."""
@@ -117,9 +139,13 @@ def build_drive(out: Path, cfg: dict, settings, dem: Path | None = None) -> Driv
         if g is not None:
             grade, source = g, "DEM (road stage)"
     else:
-        road_grade = road_grade_from_altitude(out / "aligned.parquet", None, settings)
-        if road_grade is None:
+        alt = _filled(df, "altitude_m")
+        if alt is None:
             notes.append("no GPS/VDS altitude: no road-grade candidate")
+        else:
+            road_grade = {f"road_grade_{int(L)}m": altitude_grade(t, speed, alt, L,
+                                                                 cfg["grade_bin_m"])
+                          for L in cfg["grade_smoothing_m"]}
     channels = {"time_s": t}
     for name, column in (("engine_speed_rpm", "engine_speed_rpm"),
                          ("acceleration_m_per_s2", "acceleration_m_per_s2"),
@@ -140,7 +166,7 @@ def build_drive(out: Path, cfg: dict, settings, dem: Path | None = None) -> Driv
     if par is not None and "engine_speed_rpm" in channels:
         channels["parasitic_power_w"] = par * channels["engine_speed_rpm"] * RAD_S_PER_RPM
     if road_grade is not None:
-        channels["road_grade"] = road_grade
+        channels.update(road_grade)
     cycle = Cycle(t, speed, grade, speed < STOP_SPEED_M_PER_S, out.name, channels=channels)
     if cfg["speed_smoothing_s"]:
         cycle = smooth_speed(cycle, cfg["speed_smoothing_s"])

@@ -346,12 +346,14 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
         out.append(skipped("air_compressor", "no brake pedal (EBC1 SPN 521) or engine speed"))
 
     # road grade from the GPS/VDS altitude (only when the recording states no grade)
-    if "road_grade" in ch:
-        base = {"efficiency": eta, "grade_channel": "road_grade"}
+    grade_channels = [c for c in ch if c.startswith("road_grade_")]
+    if grade_channels:
         lo, hi = cat["grade_mass_share"]
         out.append(Candidate("road_grade", "road_force",
-                             [lin.variant("road_force", base, ("grade_mass_kg",), [-inf], [inf])],
-                             0, _bounds_check([("grade mass / bus mass",
+                             [lin.variant("road_force", {"efficiency": eta, "grade_channel": c},
+                                          ("grade_mass_kg",), [-inf], [inf])
+                              for c in grade_channels],
+                             1 if len(grade_channels) > 1 else 0, _bounds_check([("grade mass / bus mass",
                                                 lambda p: p["grade_mass_kg"] / mass, lo, hi)]),
                              "ΔF = m g sin(atan G), G from the GPS/VDS altitude (road stage)"))
     else:

@@ -54,8 +54,9 @@ def groups(drive, windows, cfg) -> dict[str, list]:
         out["gear"] = [(g == k, f"gear {int(k)}") for k in np.unique(g) if np.isfinite(k)]
     out["vehicle speed"] = _bands(v * 3.6, [0.0, 0.5, 15, 30, 45, 60, 200], "km/h")
     out["grade"] = _bands(100 * w(s["grade"]), [-50, -3, -1, 1, 3, 50], "%")
-    if "road_grade" in s:
-        out["altitude grade"] = _bands(100 * w(s["road_grade"]), [-50, -3, -1, 1, 3, 50], "%")
+    alt = sorted(k for k in s if k.startswith("road_grade_"))
+    if alt:
+        out["altitude grade"] = _bands(100 * w(s[alt[len(alt) // 2]]), [-50, -3, -1, 1, 3, 50], "%")
     if "engine_speed_rpm" in s:
         out["engine speed"] = _bands(w(s["engine_speed_rpm"]), [0, 700, 900, 1100, 1300, 1600,
                                                                   5000], "rpm")

@@ -35,6 +35,8 @@ STAGE_FILES = {
     "outliers": "outliers/outliers.json", "torque": "torque/torque.json",
     "fuelmap": "fuelmap/fuelmap.json", "driveline": "driveline/driveline.json",
     "converter": "converter/converter.json", "maps": "maps/maps.json",
+    "road": "road/road.json", "roadload": "roadload/roadload.json",
+    "fuelmodel": "fuelmodel/fuelmodel.json",
 }
 RUN_LOG = "run_log.json"
 PLOT_DIR = "report"

@@ -20,12 +20,21 @@ Three estimates, each from other signals:
   The simulation is busmap's bus model (:func:`simulation.vehicle.simulate`, backward:
   the recorded speed imposed) with the identified bus (``OUT/bus.toml``: the maps, ratios,
   shift schedule, the auxiliaries the engine reports as a ``cycle_channel``), the grade of
-  ``road.parquet`` (else VDS pitch, else level) and the mass above. Each residual costs a
+  ``road.parquet`` (else VDS pitch, else level) and the mass above. The cumulative
+  difference simulated − recorded is nearly a random walk (model errors add up), so by
+  default (``objective = "increments"``) the squares of its increments over
+  ``fuel_window_s`` are minimised — generalised least squares of the paper's criterion,
+  which weighs every part of the drive alike instead of the late ones most;
+  ``"cumulative"`` takes the paper's sum literally. Each residual costs a
   simulation of the whole drive and the fuel is close to linear in (f, k, w) (the map's
-  Willans line), so it is solved by bounded Gauss-Newton steps (each a
-  :func:`scipy.optimize.lsq_linear` with the bounds, on a forward-difference Jacobian:
-  ~4 simulations a step, where :func:`scipy.optimize.least_squares` took 30 without
-  converging on the ill-conditioned problem); covariance
+  Willans line), so it is solved by Gauss-Newton steps on a forward-difference Jacobian
+  (~4 simulations a step, where :func:`scipy.optimize.least_squares` took 30 without
+  converging), clipped to the bounds. A city drive rarely determines all three: 1, v and
+  v² over 0-60 km/h are nearly collinear in the cumulative fuel, and the weakest direction
+  then only amplifies model error (grade, efficiencies) into k and w. The step is
+  therefore taken through the truncated SVD of the Jacobian (:func:`truncated_step`):
+  directions the drive determines worse than ``max_condition`` stay at the assumed values,
+  and the JSON names them. Covariance
   s² (JᵀJ)⁻¹ from its Jacobian, inflated by (1 + ρ₁)/(1 − ρ₁) for the lag-1
   autocorrelation ρ₁ of the residuals (cumulative residuals are far from independent;
   the AR(1) variance-inflation factor, e.g. Box, Jenkins & Reinsel, "Time Series
@@ -227,29 +236,54 @@ def coasting_check(df: pl.DataFrame, bus, mass_kg: float, grade: np.ndarray, cfg
 
 
 # ---------------------------------------------------------------------------- the fuel fit
+def truncated_step(jac: np.ndarray, resid: np.ndarray, max_condition: float
+                   ) -> tuple[np.ndarray, int, np.ndarray, list[list[float]]]:
+    """The Gauss-Newton step −J⁺ r through the truncated SVD of J: directions whose
+    singular value σ_i has (σ_1/σ_i)² above ``max_condition`` (what J^T J's condition would
+    be with them) are left out, i.e. held where they are (P. C. Hansen, "Rank-Deficient
+    and Discrete Ill-Posed Problems", SIAM 1998, §3.2). Returns (step, rank, singular
+    values, the held directions as unit vectors in the scaled parameters)."""
+    u, sv, vt = np.linalg.svd(jac, full_matrices=False)
+    keep = (sv[0] / np.maximum(sv, 1e-300)) ** 2 <= max_condition
+    coef = (u[:, keep].T @ resid) / sv[keep]
+    step = -(vt[keep].T @ coef)
+    return step, int(keep.sum()), sv, vt[~keep].tolist()
+
+
 class CumulativeFuelFit:
     """f, k, w of the bus by matching the simulated to the recorded cumulative fuel
     (seed 002 §2.3), with busmap's bus model driven backward on the recorded trace.
 
-    Parameters: ``dt_s`` simulation step; ``sample_s`` spacing of the cumulative-fuel
-    residuals; ``lower``/``upper`` bounds of (f, k s/m, w s²/m²) (w's lower bound is also
+    Parameters: ``dt_s`` simulation step; ``sample_s`` spacing of the cumulative fuel
+    compared; ``objective``: ``"cumulative"`` (seed 002's squared differences of the
+    cumulative fuel) or ``"increments"`` (of its increments over ``window_s``: the
+    generalised least squares of the same criterion when the cumulative difference is a
+    random walk, which its lag-1 autocorrelation of ~0.96 says it is); ``lower``/``upper`` bounds of (f, k s/m, w s²/m²) (w's lower bound is also
     held where the whole v² term m g w + ½ ρ Cd A would turn negative); ``max_iterations``
     Gauss-Newton steps at most, ``step`` the finite-difference step and ``tolerance`` the
     step that ends the iteration (both in the scaled units f, k·10 m/s, w·(10 m/s)²);
-    ``confidence`` of the intervals.
+    ``confidence`` of the intervals; ``max_condition``: directions of the parameters the
+    drive determines worse than this (condition number) are held at the start values
+    (:func:`truncated_step`).
 
     Learned: ``f_``, ``k_s_per_m_``, ``w_s2_per_m2_``, ``covariance_`` (3×3, in those
     units), ``ci_`` {name: [lo, hi]}, ``correlation_``, ``condition_number_``,
     ``fuel_rms_g_``, ``fuel_final_diff_g_``, ``nfev_``, ``autocorrelation_``,
     ``simulated_``/``recorded_`` (cumulative fuel g at ``times_``), ``initial_`` (the
-    same before the fit).
+    same before the fit), ``rank_`` (parameter directions the fit moved), ``held_`` (the
+    others), ``singular_values_`` (of the scaled Jacobian).
     """
 
     names = ("f", "k_s_per_m", "w_s2_per_m2")
 
     def __init__(self, dt_s: float, sample_s: float, lower, upper, max_iterations: int,
-                 step: float, tolerance: float, confidence: float) -> None:
-        self.dt_s, self.sample_s = dt_s, sample_s
+                 step: float, tolerance: float, confidence: float, max_condition: float,
+                 objective: str = "increments", window_s: float = 60.0) -> None:
+        if objective not in ("increments", "cumulative"):
+            raise InputError(f"[identification.roadload] objective must be 'increments' or "
+                             f"'cumulative', not {objective!r}")
+        self.dt_s, self.sample_s, self.max_condition = dt_s, sample_s, max_condition
+        self.objective, self.window_s = objective, window_s
         self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)
         self.max_iterations, self.step, self.tolerance = max_iterations, step, tolerance
         self.confidence = confidence
@@ -295,33 +329,38 @@ class CumulativeFuelFit:
         lo, hi = lower * scale, self.upper * scale
         start = np.clip(np.asarray(x0, float) * scale, lo, hi)
 
+        every = max(1, int(round(self.window_s / self.sample_s)))
+        cumulative = {}
+
         def residuals(theta):
-            return self._fuel(bus, cycle, theta) - self.recorded_
+            diff = self._fuel(bus, cycle, theta) - self.recorded_
+            cumulative[theta.tobytes()] = diff
+            return diff if self.objective == "cumulative" else np.diff(diff[::every])
 
         theta, resid = start, residuals(start)
-        self.initial_ = resid + self.recorded_
+        self.initial_ = cumulative[start.tobytes()] + self.recorded_
         nfev, self.success_, self.message_ = 1, False, "iteration limit reached"
         for _ in range(self.max_iterations):
             jac = self._jacobian(residuals, theta, resid, lo, hi)
             nfev += 3
-            # Fuel is close to linear in (f, k, w) (Willans line of the map): Gauss-Newton
-            # steps, each a bounded linear least-squares problem (scipy lsq_linear).
-            step = optimize.lsq_linear(jac, -resid, bounds=(lo - theta, hi - theta)).x
-            trial = theta + step
+            step, self.rank_, self.singular_values_, self.held_ = truncated_step(
+                jac, resid, self.max_condition)
+            trial = np.clip(theta + step, lo, hi)
             r_trial = residuals(trial)
             nfev += 1
             if r_trial @ r_trial >= resid @ resid:
                 self.success_, self.message_ = True, "no further decrease of the squared residuals"
                 break
+            moved = np.abs(trial - theta)
             theta, resid = trial, r_trial
-            if np.all(np.abs(step) <= self.tolerance):
+            if np.all(moved <= self.tolerance):
                 self.success_, self.message_ = True, "step below tolerance"
                 break
         self.jac_, self.nfev_ = jac, nfev
         active = (np.isclose(theta, lo, rtol=0, atol=1e-12)
                   | np.isclose(theta, hi, rtol=0, atol=1e-12))
         self.f_, self.k_s_per_m_, self.w_s2_per_m2_ = (float(v) for v in theta / scale)
-        self.simulated_ = resid + self.recorded_
+        self.simulated_ = cumulative[theta.tobytes()] + self.recorded_
         n, p = len(resid), 3
         rho = float(np.corrcoef(resid[:-1], resid[1:])[0, 1]) if n > 3 else 0.0
         rho = min(max(rho, 0.0), 0.999)
@@ -339,12 +378,12 @@ class CumulativeFuelFit:
         with np.errstate(invalid="ignore", divide="ignore"):
             corr = cov / np.outer(sd, sd)
         self.correlation_ = np.nan_to_num(corr)
-        # Of the scaled problem: the spread of the curvature the data give each direction.
-        d = np.sqrt(np.clip(np.diag(jtj), 1e-300, None))
-        self.condition_number_ = float(np.linalg.cond(jtj / np.outer(d, d)))
+        sv = self.singular_values_
+        self.condition_number_ = float((sv[0] / max(sv[-1], 1e-300)) ** 2)
         self.active_bounds_ = [k for k, a in zip(self.names, active) if a]
-        self.fuel_rms_g_ = float(np.sqrt(np.mean(resid ** 2)))
-        self.fuel_final_diff_g_ = float(resid[-1])
+        diff = self.simulated_ - self.recorded_
+        self.fuel_rms_g_ = float(np.sqrt(np.mean(diff ** 2)))
+        self.fuel_final_diff_g_ = float(diff[-1])
         self.t_quantile_ = tq
         return self
 
@@ -381,10 +420,11 @@ def identifiability(fit: CumulativeFuelFit, max_correlation: float, max_conditio
                            f"drive (estimate correlation {corr[i, j]:+.3f}, above "
                            f"{max_correlation:g}): the road-load force at the speeds driven "
                            "is identified, not each coefficient")
-    if fit.condition_number_ > max_condition:
-        out.append(f"the fit is ill-conditioned (condition number {fit.condition_number_:.3g} "
-                   f"of the scaled normal matrix, above {max_condition:g}): f, k and w are "
-                   "not separately identifiable on this drive")
+    if fit.rank_ < 3:
+        held = "; ".join("(" + ", ".join(f"{c:+.2f}" for c in d) + ")" for d in fit.held_)
+        out.append(f"the drive determines {fit.rank_} of the 3 combinations of f, k·10 m/s and "
+                   f"w·(10 m/s)² (condition number {fit.condition_number_:.3g} above "
+                   f"{max_condition:g}): along {held} they stay at the assumed values")
     return out
 
 
@@ -583,7 +623,8 @@ def run_stage(out: str | Path, cfg: dict, assumed: dict, aligned: Path | None = 
                             [cfg["f_min"], cfg["k_min_s_per_m"], cfg["w_min_s2_per_m2"]],
                             [cfg["f_max"], cfg["k_max_s_per_m"], cfg["w_max_s2_per_m2"]],
                             int(cfg["max_iterations"]), cfg["jacobian_step"],
-                            cfg["step_tolerance"], cfg["confidence"])
+                            cfg["step_tolerance"], cfg["confidence"], cfg["max_condition"],
+                            cfg["objective"], cfg["fuel_window_s"])
     x0 = [float(assumed["rolling_resistance_f"]), float(assumed["k_s_per_m"]),
           float(assumed["w_s2_per_m2"])]
     fit.fit(bus, cycle, t - t[0], cum, x0)
@@ -605,8 +646,10 @@ def run_stage(out: str | Path, cfg: dict, assumed: dict, aligned: Path | None = 
         "simulations": fit.nfev_, "converged": fit.success_, "message": fit.message_,
         "cd_a_m2_held": cda, "air_density_kg_per_m3": rho,
         "quadratic_n_s2_per_m2": mass_kg * G_M_PER_S2 * fit.w_s2_per_m2_ + 0.5 * rho * cda,
+        "objective": cfg["objective"], "rank": fit.rank_,
+        "singular_values": fit.singular_values_.tolist(), "held_directions": fit.held_,
         "method": "seed 002 §2.3: least squares of simulated − recorded cumulative fuel "
-                  "(busmap bus model, backward, OUT/bus.toml)"}
+                  f"({cfg['objective']}; busmap bus model, backward, OUT/bus.toml)"}
     ident["road_load_force_n"] = [
         {"speed_km_per_h": float(s * KMH_PER_MS), "force_n": float(f),
          "ci_n": [float(f - fit.t_quantile_ * d), float(f + fit.t_quantile_ * d)]}

@@ -61,8 +61,27 @@ STAGES = {s.name: s for s in (
                                          str(out / "converter")],
           ("aligned.parquet", "driveline/driveline.json"), "converter/converter.json"),
     Stage("maps", lambda rec, out: ["maps", str(out)], (), "maps/maps.json"),
+    # road: --dem (busmap run --dem) and the recording's NMEA are added by run_stage
+    Stage("road", lambda rec, out: ["road", str(out / "aligned.parquet"), "-o",
+                                    str(out / "road")],
+          ("aligned.parquet",), "road/road.json"),
+    Stage("roadload", lambda rec, out: ["roadload", str(out)],
+          ("aligned.parquet", "bus.toml"), "roadload/roadload.json"),
+    # the grade when the road stage wrote it (else fuelmodel says it assumed a level road)
+    Stage("fuelmodel", lambda rec, out: ["fuelmodel", str(out / "aligned.parquet"), "-o",
+                                         str(out / "fuelmodel")]
+          + (["--road", str(out / "road.parquet")] if (out / "road.parquet").is_file() else []),
+          ("aligned.parquet",), "fuelmodel/fuelmodel.json"),
     Stage("report", lambda rec, out: ["report", str(out)], (), "report.html"),
 )}
+
+
+def _road_options(recording: Path, dem: Path | None) -> list[str]:
+    """The road stage's elevation model and, from an MCAP recording, its /gps/nmea."""
+    extra = ["--dem", str(dem)] if dem is not None else []
+    if Path(recording).suffix == ".mcap" and Path(recording).is_file():
+        extra += ["--recording", str(recording)]
+    return extra
 
 
 def _parser(log: io.StringIO):
@@ -95,9 +114,12 @@ def _status_of(out: Path, stage: Stage) -> str:
         return "unreadable_output"
 
 
-def run_stage(parser, stage: Stage, recording: Path, out: Path, config: str | None) -> dict:
+def run_stage(parser, stage: Stage, recording: Path, out: Path, config: str | None,
+              dem: Path | None = None) -> dict:
     """Run one stage through its command; its output goes to OUT/logs/<stage>.txt."""
     argv = (["--config", config] if config else []) + stage.argv(recording, out)
+    if stage.name == "road":
+        argv += _road_options(recording, dem)
     log_file = out / "logs" / f"{stage.name}.txt"
     buffer = io.StringIO()
     start = time.perf_counter()
@@ -150,7 +172,7 @@ def run_all(recording: Path, out: Path, stages: list[str], config: str | None = 
         else:
             if name == "report":  # the report reads the log: give it everything so far
                 _write_log(out, log, time.perf_counter() - total)
-            entry = run_stage(parser, stage, recording, out, config)
+            entry = run_stage(parser, stage, recording, out, config, dem)
         log["stages"].append(entry)
         _write_log(out, log, time.perf_counter() - total)
         progress(f"{label} {entry['status']:15} {entry.get('elapsed_s', 0.0):7.2f} s"
@@ -201,6 +223,9 @@ STAGE_SETTINGS = {
     "driveline": ("identification.driveline", "identification.assumed"),
     "converter": ("identification.converter", "identification.assumed"),
     "maps": ("identification.maps", "identification.assumed"),
+    "road": ("identification.road",),
+    "roadload": ("identification.roadload", "identification.assumed"),
+    "fuelmodel": ("identification.fuelmodel", "identification.assumed"),
     "report": ("identification.report", "identification"),
 }
 

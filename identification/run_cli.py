@@ -12,7 +12,8 @@ def run_command(sub) -> None:
     p = sub.add_parser("run", help="run every identification stage: recording to maps, "
                                    "bus.toml and report",
                        description="decode, align, points, outliers, torque, fuelmap, "
-                                   "driveline, converter, maps, report ([identification] "
+                                   "driveline, converter, maps, road, roadload, fuelmodel, "
+                                   "report ([identification] "
                                    "stages), each through its own command, into one run "
                                    "folder. A stage that cannot identify something says so "
                                    "and the run goes on.")
@@ -20,8 +21,8 @@ def run_command(sub) -> None:
                                                  "busmap imports")
     p.add_argument("-o", "--output", type=Path, required=True, help="the run folder")
     p.add_argument("--dem", type=Path, default=None,
-                   help="folder of SRTM elevation tiles for the road stage (recorded in "
-                        "run.json; the road stage is not part of the run yet)")
+                   help="folder of SRTM elevation tiles for the road stage (without it "
+                        "the road stage uses the GPS altitude)")
     p.set_defaults(func=run)
 
 

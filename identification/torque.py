@@ -160,8 +160,9 @@ def full_load(df: pl.DataFrame, meta: dict, cfg: dict, relative_humidity: float
         return None, counts, nid + [{"what": "full-load curve", "why": "no full-load samples "
                                      f"(pedal ≥ {cfg['full_pedal_pct']} %) and no EC1"}]
     if measured:
-        lo = float(bins["speed_rpm"][0] - cfg["bin_rpm"] / 2)
-        hi = float(bins["speed_rpm"][-1] + cfg["bin_rpm"] / 2)
+        # Supported between the outermost bins' speeds: beyond them an interpolation would
+        # hold the last bin's torque flat, wrong where the curve falls at rated power.
+        lo, hi = float(bins["speed_rpm"][0]), float(bins["speed_rpm"][-1])
         supported = [max(lo, float(grid[0])), min(hi, float(grid[-1]))]
         inside = (grid >= supported[0]) & (grid <= supported[1])
         torque = np.interp(grid, bins["speed_rpm"], bins["value"])
@@ -225,8 +226,7 @@ def motoring(df: pl.DataFrame, grid: np.ndarray, cfg: dict) -> tuple[dict | None
     design = lambda s: np.vander((np.asarray(s, float) - x0) / 1000.0, cfg["motoring_degree"] + 1)  # noqa: E731
     params, *_ = np.linalg.lstsq(design(bins["speed_rpm"]), bins["value"], rcond=None)
     resid = bins["value"] - design(bins["speed_rpm"]) @ params
-    supported = [float(bins["speed_rpm"][0] - cfg["bin_rpm"] / 2),
-                 float(bins["speed_rpm"][-1] + cfg["bin_rpm"] / 2)]
+    supported = [float(bins["speed_rpm"][0]), float(bins["speed_rpm"][-1])]
     if len(grid) == 0:
         grid = np.arange(supported[0], supported[1] + 1, cfg["grid_step_rpm"])
     # Beyond the data the polynomial (the friction law's own form) is extrapolated, flagged.

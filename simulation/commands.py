@@ -90,6 +90,9 @@ def cycle_command(sub) -> None:
                         "from VW axle weights, grade from VDS pitch, and the channels "
                         "parasitic_power_w (EEC3 SPN 2978 x EC1 SPN 544 x EEC1 speed) and "
                         "ambient_temp_degc (AMB)")
+    p.add_argument("--road", type=Path, metavar="ROAD_PARQUET",
+                   help="with --from-recording: the grade from this road.parquet (busmap road: "
+                        "time_s, grade from GPS and an elevation model) instead of VDS pitch")
     p.add_argument("-o", "--output", type=Path, help="write the cycle as CSV")
     p.add_argument("--json", action="store_true", help="print the statistics as JSON")
     p.set_defaults(func=run_cycle)
@@ -102,11 +105,13 @@ def run_cycle(args) -> int:
     if (args.cycle is None) == (args.from_recording is None):
         raise BusmapError("give a cycle (sort1, sort2, sort3, a CSV) or --from-recording DIR")
     mass = None
+    if args.road is not None and args.from_recording is None:
+        raise BusmapError("--road goes with --from-recording DIR")
     if args.from_recording is not None:
         cycle, mass, report = trace_from_recording(
             args.from_recording, cfg["recording"]["dt_s"],
             cfg["recording"]["max_abs_acceleration_m_per_s2"],
-            speed_smoothing_s=cfg["recording"]["speed_smoothing_s"])
+            speed_smoothing_s=cfg["recording"]["speed_smoothing_s"], road=args.road)
         for line in report:
             print(line, file=sys.stderr)
     else:
@@ -143,10 +148,11 @@ def _format_stats(stats: dict) -> str:
 
 
 def trace_from_recording(folder: Path, dt_s: float, max_abs_acceleration_m_per_s2: float = 4.0,
-                         *, speed_smoothing_s: float | None = None):
+                         *, speed_smoothing_s: float | None = None, road: Path | None = None):
     """A :class:`~simulation.cycles.Cycle` from decoded tables: speed (CCVS
-    ``wheel_based_speed_km_per_h``, else VDS ``navigation_speed_km_per_h``), grade from VDS
-    pitch (0 without it), and the
+    ``wheel_based_speed_km_per_h``, else VDS ``navigation_speed_km_per_h``), grade from
+    ``road`` (a road.parquet of ``busmap road``: ``grade`` over ``time_s``, the decoded
+    clock) when given, else VDS pitch (0 without it), and the
     bus mass (median over time of the summed VW ``axle_weight_kg``, or None).
 
     ``speed_smoothing_s``: the speed is averaged over a centred window this long (sensor
@@ -194,7 +200,9 @@ def trace_from_recording(folder: Path, dt_s: float, max_abs_acceleration_m_per_s
     channels = recording_channels(folder, t, report)
     if mass is not None:
         channels["mass_kg"] = np.full(t.shape, mass)
-    cycle = Cycle(t - t[0], speed, _recording_grade(folder, t, report), speed < STOP_SPEED_M_PER_S,
+    grade = (_road_grade(Path(road), t, report) if road is not None
+             else _recording_grade(folder, t, report))
+    cycle = Cycle(t - t[0], speed, grade, speed < STOP_SPEED_M_PER_S,
                   f"{folder.name} ({table})", channels=channels).resample(dt_s)
     if speed_smoothing_s:
         cycle = smooth_speed(cycle, speed_smoothing_s)
@@ -329,6 +337,30 @@ def _recording_grade(folder: Path, t: np.ndarray, report: list[str]) -> np.ndarr
         return np.zeros_like(t)
     pitch = np.interp(t, good["timestamp_s"].to_numpy(), good["pitch_deg"].to_numpy())
     return np.tan(np.radians(pitch))
+
+
+def _road_grade(path: Path, t: np.ndarray, report: list[str]) -> np.ndarray:
+    """Grade (rise/run) at times ``t`` from a road.parquet (``busmap road``: the smoothed
+    elevation profile's derivative, seed 002 §2.2), linear in ``time_s`` between its rows."""
+    import polars as pl
+
+    if not path.is_file():
+        raise InputError("no such road.parquet (run `busmap road` first)", path=path)
+    try:
+        road = pl.read_parquet(path)
+    except Exception as err:  # polars raises several types for a damaged file
+        raise InputError(f"not a readable parquet table: {err}".splitlines()[0], path=path) from None
+    if not {"time_s", "grade"} <= set(road.columns):
+        raise InputError("no time_s or grade column: not a road.parquet", path=path)
+    good = road.select("time_s", "grade").drop_nulls().drop_nans().sort("time_s")
+    if good.height < 2:
+        raise InputError("fewer than two grade samples", path=path)
+    rt = good["time_s"].to_numpy()
+    outside = int(((t < rt[0]) | (t > rt[-1])).sum())
+    report.append(f"{path.name}: grade from {good.height} of {road.height} rows"
+                  + (f"; {outside} samples outside its time span hold its end grade" if outside
+                     else ""))
+    return np.interp(t, rt, good["grade"].to_numpy())
 
 
 def _recording_mass_kg(folder: Path, report: list[str]) -> float | None:

@@ -24,8 +24,14 @@ def busmap(*args) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="session", params=BUSES)
 def run(request, tmp_path_factory):
+    """The chain on a 40-min recording made with ``--known all``: the engine controller
+    counts every auxiliary in SPN 514/2978. Auxiliaries it does not count (fan, A/C on the
+    bus files' defaults) load the engine beyond its reported brake torque, so T_pump =
+    T_brake − J dω/dt would be too high by their torque: an effect the bus's frames cannot
+    show (the gap workflow's job), not an error of this stage. With them hidden MP1000 is
+    off by +4 % (city12) to +20 % (artic18) and μ by 0.05–0.14 (seeds 3, 11)."""
     folder = tmp_path_factory.mktemp(f"conv_{request.param}")
-    for args in (["synth", "-o", folder, "--minutes", 40, "--seed", 11, "--no-log",
+    for args in (["synth", "-o", folder, "--minutes", 40, "--seed", 11, "--no-log", "--known", "all",
                   "--bus", REPO / "simulation" / "buses" / f"{request.param}.toml"],
                  ["decode", folder / "recording.mcap", "-o", folder / "decoded", "--quiet"],
                  ["align", folder / "decoded", "-o", folder / "aligned.parquet", "--quiet"],

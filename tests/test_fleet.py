@@ -145,7 +145,7 @@ def test_second_run_processes_only_the_new_file(fleet_runs):
 
 
 def test_run_folders_look_like_busmap_run(fleet_runs):
-    from tests.test_run import RUN_FILES
+    from test_run import RUN_FILES  # tests/ is on sys.path under pytest
 
     out = fleet_runs[0]
     for folder in ("city-a", "artic-b", "series/city12", "series/artic18"):
@@ -223,7 +223,10 @@ def test_merge_equals_whole(fleet_runs, whole_city_b):
     mb = FuelInterpolator(read_vmap(whole_city_b / "maps" / "engine.vmap"))
     clean = pl.read_parquet(whole_city_b / "outliers" / "clean.parquet").filter(~pl.col("rejected"))
     n, t = clean["engine_speed_rpm"].to_numpy(), clean["torque_nm"].to_numpy()
-    diff = np.abs(ma(n, t) - mb(n, t)) / np.maximum(mb(n, t), 1.0)
+    a, b = ma(n, t, outside="nan"), mb(n, t, outside="nan")
+    keep = np.isfinite(a) & np.isfinite(b)
+    assert keep.sum() > 10
+    diff = np.abs(a[keep] - b[keep]) / np.maximum(b[keep], 1.0)
     assert np.median(diff) < 0.005 and diff.max() < 0.03, (np.median(diff), diff.max())
 
 
@@ -234,9 +237,10 @@ def _map_error_pct(folder: Path, truth_vmap: Path) -> float:
 
     clean = pl.read_parquet(folder / "outliers" / "clean.parquet").filter(~pl.col("rejected"))
     n, t = clean["engine_speed_rpm"].to_numpy(), clean["torque_nm"].to_numpy()
-    ours = FuelInterpolator(read_vmap(folder / "maps" / "engine.vmap"))(n, t)
-    truth = FuelInterpolator(read_vmap(truth_vmap))(n, t)
-    keep = truth > 0
+    ours = FuelInterpolator(read_vmap(folder / "maps" / "engine.vmap"))(n, t, outside="nan")
+    truth = FuelInterpolator(read_vmap(truth_vmap))(n, t, outside="nan")
+    keep = np.isfinite(ours) & np.isfinite(truth) & (truth > 0)
+    assert keep.sum() > 10, folder
     return float(np.median(np.abs(ours[keep] - truth[keep]) / truth[keep]) * 100)
 
 
@@ -264,9 +268,10 @@ def test_vehicle_and_series_maps_against_truth(fleet_runs, fleet_dir, whole_city
                 continue
             clean = pl.read_parquet(out / v / "outliers" / "clean.parquet").filter(~pl.col("rejected"))
             n, t = clean["engine_speed_rpm"].to_numpy(), clean["torque_nm"].to_numpy()
-            vmap = FuelInterpolator(read_vmap(out / v / "maps" / "engine.vmap"))(n, t)
-            rel = np.abs(smap(n, t) - vmap) / np.maximum(vmap, 1.0)
-            assert np.median(rel) < 0.02, (s, v, np.median(rel))
+            vmap = FuelInterpolator(read_vmap(out / v / "maps" / "engine.vmap"))(n, t, outside="nan")
+            rel = np.abs(smap(n, t, outside="nan") - vmap) / np.maximum(vmap, 1.0)
+            rel = rel[np.isfinite(rel)]
+            assert rel.size > 10 and np.median(rel) < 0.02, (s, v, np.median(rel))
 
 
 def test_worker_killed_mid_run(fleet_dir, fleet_runs, client, settings):
@@ -314,8 +319,9 @@ def test_corrupt_and_truncated_files_are_reported(fleet_dir, client, settings):
     shutil.copy(good, bad / "city-a" / "day0.mcap")
     rng = np.random.default_rng(1)
     (bad / "city-a" / "junk.mcap").write_bytes(rng.integers(0, 256, 5000, dtype=np.uint8).tobytes())
-    data = (root / "artic-a" / "day0.mcap").read_bytes()
-    (bad / "city-a" / "cut.mcap").write_bytes(data[: len(data) // 2])
+    _rewrite_small_chunks(root / "artic-a" / "day0.mcap", base / "chunked.mcap")
+    data = (base / "chunked.mcap").read_bytes()  # a logger that died: cut mid-chunk
+    (bad / "city-a" / "cut.mcap").write_bytes(data[: int(len(data) * 0.6)])
     (bad / "city-a" / "empty.mcap").write_bytes(b"")
     report = run_fleet(bad, base / "bad-out", client, settings, groups=False,
                        progress=lambda line: None)
@@ -328,6 +334,16 @@ def test_corrupt_and_truncated_files_are_reported(fleet_dir, client, settings):
     assert report["vehicles"] == {"city-a": 1, "artic-a": 1}
     on_disk = json.loads((base / "bad-out" / "fleet.json").read_text())
     assert on_disk["failed"] == report["failed"]
+
+
+def _rewrite_small_chunks(src: Path, dest: Path) -> None:
+    """The recording in 64 KiB chunks, as the logger flushes them (not synth's one chunk)."""
+    from acquisition.mcap_format import McapFrameWriter, iter_batches, read_metadata
+
+    with McapFrameWriter(dest, metadata=read_metadata(src)["busmap.recording"],
+                         chunk_size=64 * 1024) as writer:
+        for batch in iter_batches(src):
+            writer.write(batch)
 
 
 def test_cli_errors_are_one_line(tmp_path):

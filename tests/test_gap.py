@@ -1,0 +1,242 @@
+"""busmap gap (identification/gap.py): blind runs on synthetic recordings whose truth bus has
+what the recording does not state, on both truth buses (city12, artic18).
+
+Each case: a truth-bus copy (another ambient, fan or air system; an extra data effect),
+``busmap synth`` with ``--known`` leaving the hidden effect out of SPN 514/2978 (or ``--omit``
+leaving out VDS pitch / VW), then ``busmap gap REC -o OUT`` (which runs the identification).
+The cases are made once per session, two at a time (subprocesses).
+Tolerances (the issue's): the hidden effect is the first step's, cumulative-fuel error
+shrinks ≥ 5× and fuel-rate RMSE ≥ 2×; the control adds nothing and says "within the noise";
+an effect outside the catalogue (a constant power take-off) adds nothing false.
+"""
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+BUSMAP = [sys.executable, "-m", "acquisition.cli"]
+MINUTES = 20
+
+ALL_AUX = {"alternator", "fan", "aircon", "air_compressor", "steering"}
+
+#: name -> (truth bus, changes, hidden (left out of --known), --omit, --passengers, expected)
+CASES = {
+    "control": ({}, set(), None, 0, []),
+    "fan": ({"ambient": 30.0, "fan": {"on_k": 361.15, "off_k": 357.15, "drive_ratio": 1.7}},
+            {"fan"}, None, 0, ["cooling_fan"]),
+    "aircon": ({"ambient": 28.0}, {"aircon"}, None, 0, ["aircon_compressor"]),
+    "air": ({"air": {"displacement_m3": 900e-6, "other_use_kg_per_s": 2.0e-3}},
+            {"air_compressor"}, None, 0, ["air_compressor"]),
+    "grade": ({}, set(), "VDS.pitch_deg", 0, ["road_grade"]),
+    "mass": ({}, set(), "VW", 90, ["passenger_mass", "vehicle_mass"]),
+    "fan_aircon": ({"ambient": 30.0, "fan": {"on_k": 361.15, "off_k": 357.15,
+                                             "drive_ratio": 1.7}},
+                   {"fan", "aircon"}, None, 0, ["cooling_fan", "aircon_compressor"]),
+    "pto": ({"ambient": 8.0, "pto_w": 7000.0}, {"pto"}, None, 0, []),
+}
+
+
+def truth_bus(base: str, dest: Path, changes: dict) -> Path:
+    """A copy of a shipped truth bus with other [ambient] / [auxiliaries.*] values and, for
+    ``pto_w``, a constant power take-off as a data effect."""
+    src = REPO / "simulation" / "buses" / f"{base}.toml"
+    text = src.read_text(encoding="utf-8")
+    text = re.sub(r'"(' + base + r'/[^"]+)"',
+                  lambda m: '"' + (src.parent / m.group(1)).as_posix() + '"', text)
+    if "ambient" in changes:
+        text = re.sub(r"(?m)^temperature_degc = .*$", f"temperature_degc = {changes['ambient']}",
+                      text)
+    for table, key in (("auxiliaries.fan", "fan"), ("auxiliaries.air_system", "air")):
+        for k, v in changes.get(key, {}).items():
+            text, n = re.subn(r"(?ms)(^\[" + re.escape(table) + r"\].*?^)" + k + r" = [^\n]*",
+                              lambda m: m.group(1) + f"{k} = {v}", text, count=1)
+            assert n == 1, (table, k)
+    if "pto_w" in changes:
+        text += ('\n[[effects]]\nname = "pto"\nform = "constant_power"\n'
+                 f'parameters = {{ power_w = {changes["pto_w"]} }}\nknown_to_engine = false\n')
+    dest.write_text(text, encoding="utf-8")
+    return dest
+
+
+def make_case(root: Path, base: str, name: str) -> dict:
+    changes, hidden, omit, passengers, _ = CASES[name]
+    folder = root / f"{base}_{name}"
+    folder.mkdir()
+    bus = truth_bus(base, folder / "truth_bus.toml", changes)
+    extra = [e for e in ("pto",) if "pto_w" in changes]
+    known = ",".join(sorted((ALL_AUX | set(extra)) - hidden))
+    synth = [*BUSMAP, "synth", "-o", str(folder / "rec"), "--bus", str(bus), "--known", known,
+             "--seed", "11", "--minutes", str(MINUTES), "--no-log",
+             "--passengers", str(passengers)]
+    if omit:
+        synth += ["--omit", omit]
+    subprocess.run(synth, check=True, cwd=REPO, capture_output=True, text=True)
+    gap = subprocess.run([*BUSMAP, "gap", str(folder / "rec" / "recording.mcap"), "-o",
+                          str(folder / "out")], cwd=REPO, capture_output=True, text=True)
+    assert gap.returncode == 0, gap.stderr[-2000:]
+    report = json.loads((folder / "out" / "gap_report.json").read_text(encoding="utf-8"))
+    return {"folder": folder, "report": report, "stdout": gap.stdout}
+
+
+def _build(tmp_path_factory, base: str, names: list[str]) -> dict:
+    root = tmp_path_factory.mktemp(f"gap_{base}")
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        futures = {n: pool.submit(make_case, root, base, n) for n in names}
+        return {n: f.result() for n, f in futures.items()}
+
+
+@pytest.fixture(scope="session")
+def city12(tmp_path_factory):
+    return _build(tmp_path_factory, "city12", list(CASES))
+
+
+@pytest.fixture(scope="session")
+def artic18(tmp_path_factory):
+    return _build(tmp_path_factory, "artic18", list(CASES))
+
+
+def _check_single(report: dict, expected: list[str]) -> None:
+    assert report["steps"], f"nothing found; ranking: {report['rankings'][0][:4]}"
+    assert report["steps"][0]["effect"] in expected, report["steps"][0]["effect"]
+    b, f = report["baseline"], report["final"]
+    assert abs(f["cumulative_fuel_error_pct"]) * 5 <= abs(b["cumulative_fuel_error_pct"]), (b, f)
+    assert f["fuel_rate_rmse_g_per_h"] * 2 <= b["fuel_rate_rmse_g_per_h"], (b, f)
+
+
+def _check_control(report: dict) -> None:
+    assert report["steps"] == []
+    assert report["verdict"]["kind"] == "within_noise", report["verdict"]
+    assert "within the noise" in report["verdict"]["text"]
+
+
+def _check_pair(report: dict, expected: list[str]) -> None:
+    found = [s["effect"] for s in report["steps"]]
+    assert set(expected) <= set(found[:len(expected)]), found
+    assert report["final"]["fuel_rate_rmse_g_per_h"] * 2 <= report["baseline"]["fuel_rate_rmse_g_per_h"]
+
+
+def _check_pto(report: dict) -> None:
+    # The PTO is not in the catalogue: nothing false is added, the residual is called
+    # structured but unexplained, and the report says where.
+    assert report["steps"] == [], [s["effect"] for s in report["steps"]]
+    assert report["verdict"]["kind"] == "structured_unexplained", report["verdict"]
+    assert report["verdict"]["where"], report["verdict"]
+    assert report["baseline"]["cumulative_fuel_error_pct"] < -5.0  # the PTO's fuel is missing
+
+
+def _check_outputs(case: dict) -> None:
+    out = case["folder"] / "out"
+    report = case["report"]
+    for key in ("baseline", "final"):
+        assert set(report[key]) >= {"fuel_rate_rmse_g_per_h", "cumulative_fuel_error_pct", "r2"}
+    for step in report["steps"]:
+        assert {"effect", "parameters", "evidence", "after"} <= set(step)
+        assert (out / step["bus_file"]).is_file()
+    assert (out / "gap_report.html").is_file()
+    assert (out / "gap" / "residual.png").is_file()
+    assert all("why" in r for r in report["rejected"])
+    if report["steps"]:
+        from simulation.bus import load_bus
+
+        bus = load_bus(out / "bus_gap.toml")  # the improved model is a bus file others read
+        assert {f"gap_{s['effect']}" for s in report["steps"]} <= bus.effect_names
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["fan", "aircon", "air", "grade", "mass"])
+def test_city12_hidden_effect_named_first(city12, name):
+    case = city12[name]
+    _check_outputs(case)
+    _check_single(case["report"], CASES[name][4])
+
+
+@pytest.mark.slow
+def test_city12_control_adds_nothing(city12):
+    _check_outputs(city12["control"])
+    _check_control(city12["control"]["report"])
+
+
+@pytest.mark.slow
+def test_city12_two_effects_at_once(city12):
+    _check_pair(city12["fan_aircon"]["report"], CASES["fan_aircon"][4])
+
+
+@pytest.mark.slow
+def test_city12_effect_outside_catalogue(city12):
+    _check_pto(city12["pto"]["report"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["fan", "aircon", "air", "grade", "mass"])
+def test_artic18_hidden_effect_named_first(artic18, name):
+    _check_single(artic18[name]["report"], CASES[name][4])
+
+
+@pytest.mark.slow
+def test_artic18_control_adds_nothing(artic18):
+    _check_control(artic18["control"]["report"])
+
+
+@pytest.mark.slow
+def test_artic18_two_effects_at_once(artic18):
+    _check_pair(artic18["fan_aircon"]["report"], CASES["fan_aircon"][4])
+
+
+@pytest.mark.slow
+def test_artic18_effect_outside_catalogue(artic18):
+    _check_pto(artic18["pto"]["report"])
+
+
+# ---- fast unit tests of the pieces -------------------------------------------------------
+def test_new_forms_are_data_and_linear():
+    from simulation.effects import Effect
+
+    n = np.array([600.0, 1000.0, 2000.0])
+    ch = {"fan_drive_state": np.array([0.0, 1.0, 1.0]), "time_s": np.array([0.0, 10.0, 40.0]),
+          "ambient_temp_degc": np.full(3, 30.0), "vehicle_speed_m_per_s": np.array([0, 5, 10.0])}
+    fan = Effect("f", "fan_cubic", {"power_w": 10000.0, "n0_rpm": 2000.0,
+                                    "engage_channel": "fan_drive_state", "on_above": 1.0})
+    assert fan.power_w(n, ch).tolist() == pytest.approx([0.0, 1250.0, 10000.0])
+    ac = Effect("a", "aircon_cycling", {"power_w": 9000.0, "full_power_rpm": 1800.0,
+                                        "duty_ambient_degc": [30.0], "duty": [0.5],
+                                        "period_s": 60.0, "phase_s": 0.0})
+    assert ac.power_w(n, ch).tolist() == pytest.approx([3000.0, 5000.0, 0.0])
+    road = Effect("r", "road_force", {"efficiency": 0.9, "constant_n": 900.0})
+    assert road.power_w(n, ch).tolist() == pytest.approx([0.0, 5000.0, 10000.0])
+
+
+def test_air_governor_loads_after_braking():
+    from simulation.effects import air_governor_loaded
+
+    t = np.arange(0.0, 200.0, 0.1)
+    brake = np.where((t % 20.0) < 2.0, 100.0, 0.0)  # ten full applications
+    loaded = air_governor_loaded(t, np.full(t.size, 1000.0), brake,
+                                 use_bar_per_application=0.5, leak_bar_per_s=0.0,
+                                 refill_bar_per_rev=0.002, band_bar=1.5)
+    first = np.flatnonzero(loaded)[0]
+    assert 60.0 <= t[first] <= 60.5  # applications at 20, 40, 60 s (t = 0 is no rise): 1.5 bar
+    assert 0.1 < loaded.mean() < 0.9  # refills, unloads, loads again
+
+
+def test_candidate_fit_recovers_a_known_amplitude():
+    from identification.gap_effects import Candidate, Variant, fit_candidate
+
+    rng = np.random.default_rng(1)
+    x = np.clip(np.sin(np.arange(900) / 15.0), 0, None)
+    r = 300.0 * x + rng.normal(0, 50.0, x.size)
+    cand = Candidate("c", "constant_power", [Variant({}, ("power_w",), x[:, None],
+                                                     np.array([0.0]), np.array([np.inf]))],
+                     0, lambda p: (True, ""), "")
+    fit = fit_candidate(cand, r, 6)
+    assert fit["parameters"]["power_w"] == pytest.approx(300.0, rel=0.05)
+    assert fit["cv_improvement_pct"] > 50 and fit["cv_t"] > 3
+    noise = fit_candidate(cand, rng.normal(0, 50.0, x.size), 6)
+    assert noise["cv_improvement_pct"] < 3
