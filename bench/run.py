@@ -12,6 +12,7 @@ from acquisition.settings import Settings  # noqa: E402
 from bench import bench_decode, bench_foxglove, bench_fuelmap, bench_identify, bench_logger, bench_mcap, bench_sim  # noqa: E402
 from bench import bench_hybrid  # noqa: E402
 from bench import bench_gap  # noqa: E402
+from bench import bench_fleet  # noqa: E402
 from bench.common import save  # noqa: E402
 
 
@@ -27,6 +28,7 @@ def main() -> int:
         "fuelmap": bench_fuelmap.run(settings),
         "hybrid": bench_hybrid.run(settings.get("simulation.study.hybrid.minutes")),
         "gap": bench_gap.run(settings.get("bench.gap_minutes")),
+        "fleet": bench_fleet.run(settings),
     }
     for name, result in results.items():
         path = save(name, result)

@@ -83,7 +83,7 @@ COLUMNS = [
     "time_s", "engine_speed_rpm", "actual_torque_pct", "friction_torque_pct",
     "parasitic_loss_pct", "reference_torque_nm", "engine_indicated_torque_nm",
     "engine_brake_torque_nm", "engine_parasitic_torque_nm", "engine_map_torque_nm",
-    "engine_friction_torque_nm", "engine_power_kw", "fuel_rate_raw_g_per_h",
+    "engine_friction_torque_nm", "engine_friction_raw_torque_nm", "engine_power_kw", "fuel_rate_raw_g_per_h",
     "fuel_rate_g_per_h", "input_shaft_speed_rpm", "output_shaft_speed_rpm",
     "converter_speed_ratio", "gearbox_ratio", "current_gear", "selected_gear",
     "lockup_engaged", "shift_in_process", "driveline_engaged", "vehicle_speed_m_per_s",
@@ -226,6 +226,17 @@ def resample_hold(t: np.ndarray, x: np.ndarray, grid: np.ndarray, max_gap_s: flo
     keep = (i >= 0) & (grid - t[np.clip(i, 0, None)] <= max_gap_s)
     out[keep] = x[i[keep]]
     return out
+
+
+def with_high_resolution_torque(eec1: pl.DataFrame) -> pl.DataFrame:
+    """EEC1 with ``actual_engine_torque_pct`` = SPN 513 + SPN 4154 (the fractional percent,
+    0.125 % steps, J1939-71) where the engine sends SPN 4154; SPN 513 alone where it does
+    not (not available): the whole percent steps of SPN 513 alone are 13 N m on a 1300 N m
+    engine, too coarse for the fuel map at idle."""
+    if "actual_torque_high_res_pct" not in eec1.columns:
+        return eec1
+    return eec1.with_columns(pl.col("actual_engine_torque_pct")
+                             + pl.col("actual_torque_high_res_pct").fill_null(0.0))
 
 
 def allowed_gap_s(t: np.ndarray, max_gap_s: float, max_gap_periods: float) -> float:
@@ -393,6 +404,8 @@ def align(folder: str | Path, cfg: dict, assumed: dict) -> Aligned:
         sa = choice.pop("source_address_int")
         sources[name] = choice
         series[name] = table.filter(pl.col("source_address") == sa)
+    if "EEC1" in series:
+        series["EEC1"] = with_high_resolution_torque(series["EEC1"])
 
     if "EEC1" in series:
         t_eec1 = np.sort(series["EEC1"]["timestamp_s"].to_numpy())
@@ -433,12 +446,11 @@ def align(folder: str | Path, cfg: dict, assumed: dict) -> Aligned:
         not_identified.append({"what": "engine torques in N m",
                                "why": "no EC1 (PGN 65251) reference torque and no "
                                       "fallback_reference_torque_nm in pipeline.toml"})
-    friction = FrictionCurve(cfg["friction_bin_rpm"], cfg["friction_degree"],
-                             cfg["friction_min_samples"])
+    friction_cfg = cfg["friction"]
+    friction = FrictionCurve(friction_cfg["degree"], friction_cfg["min_samples"])
     if ref["value"]:
-        raw_friction = (cols["friction_torque_pct"] - np.nan_to_num(cols["parasitic_loss_pct"])) \
-            * ref["value"] / 100.0
-        friction.fit(cols["engine_speed_rpm"], raw_friction)
+        reported = reported_friction_nm(cols, ref["value"])
+        friction.fit(friction_bins(cols["engine_speed_rpm"], reported, friction_cfg["bin_rpm"]))
     derived = derive(cols, ref["value"], cfg, assumed, friction)
     cols.update(derived)
 
@@ -518,9 +530,23 @@ def reference_torque(ec1: pl.DataFrame | None, cfg: dict) -> tuple[dict, dict | 
     return {"value": ref, "source": "EC1 SPN 544"}, ec1_info
 
 
+def friction_bins(speed_rpm: np.ndarray, friction_nm: np.ndarray, bin_rpm: float) -> pl.DataFrame:
+    """Per engine-speed bin the count and sums of the reported bare-engine friction
+    (SPN 514 − SPN 2978) × SPN 544: sufficient statistics of :class:`FrictionCurve`, which
+    merge across recordings by summing (``friction_bin``, ``n``, ``sum_speed_rpm``,
+    ``sum_friction_nm``)."""
+    ok = np.isfinite(speed_rpm) & np.isfinite(friction_nm) & (speed_rpm > 0)
+    table = pl.DataFrame({"friction_bin": np.floor(speed_rpm[ok] / bin_rpm).astype(np.int32),
+                          "speed": speed_rpm[ok], "friction": friction_nm[ok]})
+    return (table.group_by("friction_bin")
+            .agg(pl.len().cast(pl.Int64).alias("n"), pl.col("speed").sum().alias("sum_speed_rpm"),
+                 pl.col("friction").sum().alias("sum_friction_nm"))
+            .sort("friction_bin"))
+
+
 @dataclass
 class FrictionCurve:
-    """The bare engine's friction torque over speed, T_f(n) = a + b s + c s², s = n/1000 rpm
+    """The bare engine's friction torque over speed, T_f(n) = a s² + b s + c, s = n/1000 rpm
     (the Chen–Flynn friction mean effective pressure, Heywood, *Internal Combustion Engine
     Fundamentals*, 2nd ed., §13.5), fitted to (SPN 514 − SPN 2978) × SPN 544.
 
@@ -528,12 +554,11 @@ class FrictionCurve:
     (13 N m on a 1300 N m engine) and the parasitic load SPN 2978 barely moves, so their
     rounding does not average out where the engine dwells (idle): sample by sample the bare
     torque would be off by up to a step there. Friction is a smooth function of speed, so
-    the mean friction of each speed bin (every bin weighted alike, so that the hours at idle
-    do not outweigh the rest) is fitted by least squares; the rounding errors of the bins,
-    different at every speed, average out in the curve.
+    the mean friction of each speed bin (:func:`friction_bins`; every bin weighted alike, so
+    that the hours at idle do not outweigh the rest) is fitted by least squares; the
+    rounding errors of the bins, different at every speed, average out in the curve.
     """
 
-    bin_rpm: float
     degree: int
     min_samples: int
     coef_: np.ndarray | None = field(default=None, init=False)
@@ -541,37 +566,40 @@ class FrictionCurve:
     bins_: int = field(default=0, init=False)
     rms_residual_nm_: float = field(default=math.nan, init=False)
 
-    def fit(self, speed_rpm: np.ndarray, friction_nm: np.ndarray) -> "FrictionCurve":
-        ok = np.isfinite(speed_rpm) & np.isfinite(friction_nm) & (speed_rpm > 0)
-        k = np.floor(speed_rpm[ok] / self.bin_rpm).astype(np.int64)
-        if len(k) == 0:
+    def fit(self, bins: pl.DataFrame) -> "FrictionCurve":
+        """Fit to the per-bin statistics of :func:`friction_bins` (of one recording or
+        summed over many)."""
+        use = bins.filter(pl.col("n") >= self.min_samples)
+        if use.height <= self.degree:
             return self
-        keys, inv, counts = np.unique(k, return_inverse=True, return_counts=True)
-        mean_n = np.bincount(inv, speed_rpm[ok]) / counts
-        mean_f = np.bincount(inv, friction_nm[ok]) / counts
-        use = counts >= self.min_samples
-        if use.sum() <= self.degree:
-            return self
-        s = mean_n[use] / 1000.0
-        self.coef_ = np.polyfit(s, mean_f[use], self.degree)
-        self.speed_range_rpm_ = (float(mean_n[use].min()), float(mean_n[use].max()))
-        self.bins_ = int(use.sum())
-        self.rms_residual_nm_ = float(np.sqrt(np.mean((np.polyval(self.coef_, s) - mean_f[use]) ** 2)))
+        speed = (use["sum_speed_rpm"] / use["n"]).to_numpy()
+        friction = (use["sum_friction_nm"] / use["n"]).to_numpy()
+        self.coef_ = np.polyfit(speed / 1000.0, friction, self.degree)
+        self.speed_range_rpm_ = (float(speed.min()), float(speed.max()))
+        self.bins_ = use.height
+        self.rms_residual_nm_ = float(np.sqrt(np.mean((self.predict(speed) - friction) ** 2)))
         return self
 
-    def predict(self, speed_rpm: np.ndarray) -> np.ndarray:
+    def predict(self, speed_rpm) -> np.ndarray:
         """Friction torque, N m (positive), at ``speed_rpm``; NaN before a fit."""
         if self.coef_ is None:
             return np.full(np.shape(speed_rpm), np.nan)
         return np.polyval(self.coef_, np.asarray(speed_rpm, float) / 1000.0)
 
     def summary(self) -> dict:
-        return {"form": "T_f = a s^2 + b s + c, s = n/1000 rpm" if self.degree == 2
-                else f"polynomial of degree {self.degree} in s = n/1000 rpm",
+        return {"form": f"polynomial of degree {self.degree} in s = n/1000 rpm (Chen-Flynn for 2)",
                 "coefficients_nm": None if self.coef_ is None else [round(float(c), 4) for c in self.coef_],
                 "speed_range_rpm": self.speed_range_rpm_, "bins": self.bins_,
                 "rms_residual_nm": None if self.coef_ is None else round(self.rms_residual_nm_, 3),
-                "source": "EEC3 SPN 514 - SPN 2978, x EC1 SPN 544, per speed bin"}
+                "source": "EEC3 SPN 514 - SPN 2978, x EC1 SPN 544, mean per speed bin"}
+
+
+def reported_friction_nm(cols: dict[str, np.ndarray], ref_nm: float | None) -> np.ndarray:
+    """The bare engine's friction as the ECU reports it, (SPN 514 − SPN 2978) × SPN 544, N m
+    (SPN 2978 taken as 0 where the bus sends SPN 514 without it)."""
+    fric, para = cols["friction_torque_pct"], cols["parasitic_loss_pct"]
+    para = np.where(np.isfinite(fric) & ~np.isfinite(para), 0.0, para)
+    return (fric - para) * (ref_nm if ref_nm else np.nan) / 100.0
 
 
 def derive(cols: dict[str, np.ndarray], ref_nm: float | None, cfg: dict, assumed: dict,
@@ -585,7 +613,8 @@ def derive(cols: dict[str, np.ndarray], ref_nm: float | None, cfg: dict, assumed
     act, fric = cols["actual_torque_pct"], cols["friction_torque_pct"]
     para = np.where(np.isfinite(fric) & ~np.isfinite(cols["parasitic_loss_pct"]), 0.0,
                     cols["parasitic_loss_pct"])
-    friction_nm = (fric - para) * ref / 100.0
+    friction_nm = reported_friction_nm(cols, ref_nm)
+    out_raw = friction_nm
     if friction is not None and friction.coef_ is not None:
         friction_nm = np.where(np.isfinite(fric), friction.predict(cols["engine_speed_rpm"]), np.nan)
     indicated = act * ref / 100.0
@@ -594,7 +623,8 @@ def derive(cols: dict[str, np.ndarray], ref_nm: float | None, cfg: dict, assumed
            "engine_brake_torque_nm": (act - fric) * ref / 100.0,
            "engine_parasitic_torque_nm": para * ref / 100.0,
            "engine_map_torque_nm": indicated - friction_nm,
-           "engine_friction_torque_nm": friction_nm}
+           "engine_friction_torque_nm": friction_nm,
+           "engine_friction_raw_torque_nm": out_raw}
     omega = cols["engine_speed_rpm"] * 2 * math.pi / 60
     out["engine_power_kw"] = out["engine_brake_torque_nm"] * omega / 1000.0
     eng, inp, outp = cols["engine_speed_rpm"], cols["input_shaft_speed_rpm"], cols["output_shaft_speed_rpm"]

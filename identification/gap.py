@@ -86,26 +86,37 @@ def road_grade_from_altitude(aligned_path: Path, dem: Path | None, settings) -> 
     return road["grade"].cast(pl.Float64).fill_null(0.0).to_numpy()
 
 
-def altitude_grade(t: np.ndarray, speed_m_per_s: np.ndarray, altitude_m: np.ndarray,
-                   smoothing_m: float, bin_m: float) -> np.ndarray:
-    """Road grade over time from a GPS/VDS altitude (SPN 580): the altitude averaged over
-    ``bin_m`` of wheel distance (CCVS SPN 84), smoothed by a Gaussian of ``smoothing_m``
-    (σ) over distance and differentiated, dz/ds (rise/run). GPS altitude errors are tens of
-    metres-long walks, so the length trades noise against the street's grade changes."""
-    dist = np.concatenate(([0.0], np.cumsum(0.5 * (speed_m_per_s[1:] + speed_m_per_s[:-1])
+def drive_distance_m(t: np.ndarray, speed_m_per_s: np.ndarray) -> np.ndarray:
+    """Distance from the start, ∫ v dt (trapezoid) of the wheel-based speed (CCVS SPN 84), m
+    (as :func:`simulation.effects.road_force_power_w` reads a grade profile)."""
+    return np.concatenate(([0.0], np.cumsum(0.5 * (speed_m_per_s[1:] + speed_m_per_s[:-1])
                                             * np.diff(t))))
-    edges = np.arange(0.0, dist[-1] + bin_m, bin_m)
-    if edges.size < 3:
-        return np.zeros(t.size)
+
+
+def altitude_bins(distance_m: np.ndarray, altitude_m: np.ndarray, bin_m: float):
+    """The altitude averaged over ``bin_m`` intervals of distance: (edges, mean, count)."""
+    edges = np.arange(0.0, distance_m[-1] + bin_m, bin_m)
+    if edges.size < 2:
+        edges = np.array([0.0, bin_m])
+    k = np.clip(np.digitize(distance_m, edges) - 1, 0, edges.size - 2)
+    ok = np.isfinite(altitude_m)
+    count = np.bincount(k[ok], minlength=edges.size - 1)
+    mean = np.bincount(k[ok], weights=altitude_m[ok], minlength=edges.size - 1) / np.maximum(count, 1)
+    return edges, np.where(count > 0, mean, np.nan), count
+
+
+def smoothed_grade_profile(edges: np.ndarray, mean_alt: np.ndarray, smoothing_m: float):
+    """Grade at the interval centres from binned altitudes: a Gaussian of ``smoothing_m`` (σ)
+    over distance, differentiated (dz/ds, rise/run). GPS altitude errors are walks tens of
+    metres long, so the length trades noise against the street's grade changes."""
     centre = 0.5 * (edges[1:] + edges[:-1])
-    idx = np.clip(np.digitize(dist, edges) - 1, 0, centre.size - 1)
-    count = np.bincount(idx, minlength=centre.size)
-    mean = np.bincount(idx, weights=altitude_m, minlength=centre.size) / np.maximum(count, 1)
-    z = np.interp(centre, centre[count > 0], mean[count > 0])
-    k = np.arange(-4 * smoothing_m, 4 * smoothing_m + bin_m, bin_m)
+    ok = np.isfinite(mean_alt)
+    z = np.interp(centre, centre[ok], mean_alt[ok])
+    step = float(edges[1] - edges[0])
+    k = np.arange(-4 * smoothing_m, 4 * smoothing_m + step, step)
     w = np.exp(-0.5 * (k / smoothing_m) ** 2)
-    zs = np.convolve(np.pad(z, k.size // 2, mode="edge"), w / w.sum(), mode="valid")
-    return np.interp(dist, centre, np.gradient(zs, bin_m))
+    zs = np.convolve(np.pad(z, k.size // 2, mode="edge"), w / w.sum(), mode="valid")[:z.size]
+    return centre, np.gradient(zs, step) if z.size > 1 else np.zeros(z.size)
 
 
 def build_drive(out: Path, cfg: dict, settings, dem: Path | None = None) -> Drive:
@@ -139,13 +150,12 @@ def build_drive(out: Path, cfg: dict, settings, dem: Path | None = None) -> Driv
         if g is not None:
             grade, source = g, "DEM (road stage)"
     else:
-        alt = _filled(df, "altitude_m")
-        if alt is None:
+        alt = df["altitude_m"].cast(pl.Float64).fill_nan(None).to_numpy() \
+            if "altitude_m" in df.columns else None
+        if alt is None or not np.isfinite(alt).any():
             notes.append("no GPS/VDS altitude: no road-grade candidate")
         else:
-            road_grade = {f"road_grade_{int(L)}m": altitude_grade(t, speed, alt, L,
-                                                                 cfg["grade_bin_m"])
-                          for L in cfg["grade_smoothing_m"]}
+            road_grade = alt
     channels = {"time_s": t}
     for name, column in (("engine_speed_rpm", "engine_speed_rpm"),
                          ("acceleration_m_per_s2", "acceleration_m_per_s2"),
@@ -166,7 +176,7 @@ def build_drive(out: Path, cfg: dict, settings, dem: Path | None = None) -> Driv
     if par is not None and "engine_speed_rpm" in channels:
         channels["parasitic_power_w"] = par * channels["engine_speed_rpm"] * RAD_S_PER_RPM
     if road_grade is not None:
-        channels.update(road_grade)
+        channels["altitude_m"] = road_grade  # not-available samples stay NaN
     cycle = Cycle(t, speed, grade, speed < STOP_SPEED_M_PER_S, out.name, channels=channels)
     if cfg["speed_smoothing_s"]:
         cycle = smooth_speed(cycle, cfg["speed_smoothing_s"])

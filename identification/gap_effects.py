@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from simulation.effects import Effect, G_M_PER_S2
+from simulation.effects import AIR_LOADED_CHANNEL, G_M_PER_S2, Effect, _air_prepare
 
 #: Catalogue effects not fitted here yet (named in the report so that nobody assumes they were tried).
 NOT_IN_CATALOGUE_YET = ("ambient correction of engine torque (no part-load fuel change in a "
@@ -51,6 +51,7 @@ class Candidate:
     describe: str
     folds: np.ndarray | None = None   # fold of each window (None: the contiguous blocks)
     extra: dict = field(default_factory=dict)
+    custom: object = None             # f(r, k) -> the fit dict, for a fit with a prior
 
 
 # ---- features -------------------------------------------------------------------------------
@@ -194,7 +195,7 @@ def rank_candidates(drive, windows, state, cfg) -> list[dict]:
         if isinstance(cand, dict):  # not applicable on this drive
             out.append(cand)
             continue
-        fit = fit_candidate(cand, r, k)
+        fit = cand.custom(r, k) if cand.custom is not None else fit_candidate(cand, r, k)
         ok, why_not = cand.plausible(fit["parameters"])
         reasons = []
         if fit["cv_improvement_pct"] < cfg["min_cv_improvement_pct"]:
@@ -226,10 +227,124 @@ def rank_candidates(drive, windows, state, cfg) -> list[dict]:
                 "variants_searched": len(cand.variants),
                 "plausibility": why_not if not ok else "within the bounds",
                 "linearised_fuel_g": round(float(fit["fit"].sum() * cfg["window_s"] / 3600), 1)},
-            "_fit": fit,
+            "_fit": fit, "_cand": cand,
         })
     out.sort(key=lambda c: (not c["accepted"], -(c["cv_improvement_pct"] if c["cv_improvement_pct"] is not None else -1e9)))
+    if not any(c["accepted"] for c in out) and cfg["pair_top"] >= 2:
+        pair = best_pair(out, r, k, cfg)
+        if pair is not None:
+            out.insert(0, pair)
     return out
+
+
+def _variant_sse(v: Variant, r: np.ndarray) -> float:
+    G, c = v.X.T @ v.X, v.X.T @ r
+    theta = _solve(G, c, v.lo, v.hi)
+    return _sse(float(r @ r), G, c, theta)
+
+
+def _joint(a: Variant, b: Variant) -> Variant:
+    v = Variant({"a": a, "b": b}, a.linear + b.linear, np.column_stack([a.X, b.X]),
+                np.r_[a.lo, b.lo], np.r_[a.hi, b.hi])
+    return v
+
+
+def _joint_preselect(va: list[Variant], vb: list[Variant], r: np.ndarray, keep: int,
+                     max_combinations: int) -> list[Variant]:
+    """The ``keep`` variant pairs with the smallest joint (unbounded) in-sample SSE; each
+    side first cut to its best singles so that at most ``max_combinations`` are scored (a
+    variant that fits badly alone may fit well beside the other effect: the joint score
+    decides)."""
+    side = max(1, int(math.sqrt(max_combinations)))
+    if len(va) * len(vb) > max_combinations:
+        va = sorted(va, key=lambda v: _variant_sse(v, r))[:side] if len(va) > side else va
+        vb = sorted(vb, key=lambda v: _variant_sse(v, r))[:max(1, max_combinations // len(va))]
+    rr = float(r @ r)
+    scored = []
+    for a in va:
+        for b in vb:
+            X = np.column_stack([a.X, b.X])
+            G, c = X.T @ X, X.T @ r
+            try:
+                theta = np.linalg.solve(G + 1e-9 * np.trace(G) * np.eye(c.size), c)
+            except np.linalg.LinAlgError:
+                continue
+            scored.append((rr - float(c @ theta), a, b))
+    scored.sort(key=lambda x: x[0])
+    return [_joint(a, b) for _, a, b in scored[:keep]]
+
+
+def _judge_pair(fit: dict, ca: Candidate, cb: Candidate, r: np.ndarray, cfg: dict):
+    """(a, b, lead, its parameters, partner, its parameters) when the joint fit passes every
+    test and both members are plausible, else None."""
+    if (fit["cv_improvement_pct"] < cfg["min_cv_improvement_pct"]
+            or fit["cv_t"] < cfg["min_cv_t"] or fit["delta_bic"] > cfg["max_delta_bic"]):
+        return None
+    v = fit["variant"]
+    a, b = v.parameters["a"], v.parameters["b"]
+    ta, tb = fit["theta"][:len(a.linear)], fit["theta"][len(a.linear):]
+    pa = {**a.parameters, **dict(zip(a.linear, map(float, ta)))}
+    pb = {**b.parameters, **dict(zip(b.linear, map(float, tb)))}
+    if not (ca.plausible(pa)[0] and cb.plausible(pb)[0]):
+        return None
+    sse_joint = fit["sse_after"]
+    share_a = float(((r - b.X @ tb) ** 2).sum()) - sse_joint   # what a adds beyond b
+    share_b = float(((r - a.X @ ta) ** 2).sum()) - sse_joint
+    if share_a >= share_b:
+        return a, b, ca, pa, cb, pb
+    return a, b, cb, pb, ca, pa
+
+
+def best_pair(ranked: list[dict], r: np.ndarray, k: int, cfg: dict) -> dict | None:
+    """When no single candidate passes: two candidates fitted jointly (their top variants
+    crossed), for effects that hide each other (a missing load and an identified road load
+    that absorbed it). The accepted pair's member with the larger marginal contribution is
+    returned as the step (with the pair's parameters); the greedy loop finds the other."""
+    pool = [c for c in ranked if "_cand" in c and not c["_cand"].custom
+            and not any(getattr(v, "vector", False) for v in c["_cand"].variants)]
+    pool.sort(key=lambda c: -c["_fit"]["in_sample_improvement_pct"])
+    pool = pool[:int(cfg["pair_top"])]
+    m = int(cfg["pair_variants"])
+    best = None
+    for i in range(len(pool)):
+        for j in range(i + 1, len(pool)):
+            ca, cb = pool[i]["_cand"], pool[j]["_cand"]
+            combos = _joint_preselect(ca.variants, cb.variants, r, m * m,
+                                      int(cfg["pair_max_combinations"]))
+            joint = Candidate(f"{ca.effect}+{cb.effect}", "pair", combos,
+                              ca.grid_parameters + cb.grid_parameters, None, "")
+            fit = fit_candidate(joint, r, k)
+            judged = _judge_pair(fit, ca, cb, r, cfg)
+            if judged is not None and (best is None or fit["cv_improvement_pct"]
+                                       > best[0]["cv_improvement_pct"]):
+                best = (fit, *judged)
+    if best is None:
+        return None
+    fit, a, b, lead, params, partner, partner_params = best
+    ci = {name: float(h) for name, h in zip(a.linear + b.linear,
+                                            fit["ci95_half_width"].values())} \
+        if isinstance(fit["ci95_half_width"], dict) else {}
+    return {
+        "effect": lead.effect, "form": lead.form, "describe": lead.describe,
+        "parameters": _round(params), "accepted": True,
+        "why": f"accepted jointly with {partner.effect} (no single candidate passed)",
+        "plausible": True, "plausibility": "within the bounds",
+        "cv_improvement_pct": round(fit["cv_improvement_pct"], 2),
+        "cv_t": round(fit["cv_t"], 2) if math.isfinite(fit["cv_t"]) else 999.0,
+        "delta_bic": round(fit["delta_bic"], 1),
+        "evidence": {
+            "cv_improvement_pct": round(fit["cv_improvement_pct"], 2),
+            "cv_t": round(fit["cv_t"], 2) if math.isfinite(fit["cv_t"]) else 999.0,
+            "cv_fold_gain_g2_per_h2": [round(x, 1) for x in fit["cv_fold_gain"]],
+            "cv": f"{k} time blocks, fitted jointly with {partner.effect}",
+            "in_sample_improvement_pct": round(fit["in_sample_improvement_pct"], 2),
+            "delta_bic": round(fit["delta_bic"], 1),
+            "ci95_half_width": _round({n: ci[n] for n in ci if n in params}),
+            "variants_searched": m * m,
+            "plausibility": "within the bounds",
+            "partner": {"effect": partner.effect, "parameters": _round(partner_params)},
+            "linearised_fuel_g": round(float(fit["fit"].sum() * cfg["window_s"] / 3600), 1)},
+    }
 
 
 def _round(d: dict) -> dict:
@@ -321,20 +436,22 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
     # air compressor loaded after braking
     if all(c in ch for c in ("brake_pedal_pct", "engine_speed_rpm", "time_s")):
         air_vars = []
-        for use in cat["air_use_bar_per_application"]:
-            for refill in cat["air_refill_bar_per_rev"]:
-                params = {"ref_rpm": cat["air_ref_rpm"], "use_bar_per_application": use,
-                          "leak_bar_per_s": cat["air_leak_bar_per_s"],
-                          "refill_bar_per_rev": refill, "band_bar": cat["air_band_bar"]}
-                from simulation.effects import AIR_LOADED_CHANNEL, _air_prepare
-                pre = _air_prepare(dict(ch), **params)
-                if not pre[AIR_LOADED_CHANNEL].any():
-                    continue
-                air_vars.append(lin.variant("air_compressor_governor", params,
-                                            ("loaded_power_w", "unloaded_power_w"),
-                                            [0.0, 0.0], [inf, inf], channels=pre))
+        import itertools
+
+        for use, refill, leak in itertools.product(cat["air_use_bar_per_application"],
+                                                   cat["air_refill_bar_per_rev"],
+                                                   cat["air_leak_bar_per_s"]):
+            params = {"ref_rpm": cat["air_ref_rpm"], "use_bar_per_application": use,
+                      "leak_bar_per_s": leak, "refill_bar_per_rev": refill,
+                      "band_bar": cat["air_band_bar"]}
+            pre = _air_prepare(dict(ch), **params)
+            if not pre[AIR_LOADED_CHANNEL].any():
+                continue
+            air_vars.append(lin.variant("air_compressor_governor", params,
+                                        ("loaded_power_w", "unloaded_power_w"),
+                                        [0.0, 0.0], [inf, inf], channels=pre))
         if air_vars:
-            out.append(Candidate("air_compressor", "air_compressor_governor", air_vars, 2,
+            out.append(Candidate("air_compressor", "air_compressor_governor", air_vars, 3,
                                  _bounds_check([("loaded power (W)",
                                                  lambda p: p["loaded_power_w"], 0.0,
                                                  cat["air_max_loaded_power_w"])]),
@@ -346,19 +463,11 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
         out.append(skipped("air_compressor", "no brake pedal (EBC1 SPN 521) or engine speed"))
 
     # road grade from the GPS/VDS altitude (only when the recording states no grade)
-    grade_channels = [c for c in ch if c.startswith("road_grade_")]
-    if grade_channels:
-        lo, hi = cat["grade_mass_share"]
-        out.append(Candidate("road_grade", "road_force",
-                             [lin.variant("road_force", {"efficiency": eta, "grade_channel": c},
-                                          ("grade_mass_kg",), [-inf], [inf])
-                              for c in grade_channels],
-                             1 if len(grade_channels) > 1 else 0, _bounds_check([("grade mass / bus mass",
-                                                lambda p: p["grade_mass_kg"] / mass, lo, hi)]),
-                             "ΔF = m g sin(atan G), G from the GPS/VDS altitude (road stage)"))
+    if "altitude_m" in ch:
+        out += grade_candidates(lin, cfg, eta, mass)
     else:
         out.append(skipped("road_grade", "the cycle already has the recorded grade "
-                                         "(VDS pitch or DEM), or no altitude"))
+                                         "(VDS pitch or DEM), or there is no altitude"))
 
     # vehicle mass: one offset, and per stop-to-stop segment
     need = ("acceleration_m_per_s2", "time_s")
@@ -416,20 +525,152 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
     else:
         out.append(skipped("cold_engine", "the engine is warm (coolant ≥ 70 °C) throughout"))
     rho = bus.ambient.air_density_kg_per_m3
-    for name, key, label, scale, bounds in (
-            ("rolling_resistance", "constant_n", "Δf", 1.0 / (mass * G_M_PER_S2),
-             cat["rolling_f_delta"]),
-            ("aero_drag", "quadratic_n_s2_per_m2", "Δ(Cd A) (m²)", 2.0 / rho,
-             cat["drag_cda_delta_m2"]),
-            ("rotating_inertia", "inertial_mass_kg", "Δe", 1.0 / mass,
-             cat["rotating_share_delta"])):
+    road = bus.road
+    # Plausibility of the bus's resulting coefficient (identified or assumed + the fit).
+    for name, key, label, scale, now, bounds in (
+            ("rolling_resistance", "constant_n", "f", 1.0 / (mass * G_M_PER_S2), road.f,
+             cat["rolling_f"]),
+            ("aero_drag", "quadratic_n_s2_per_m2", "Cd A (m²)", 2.0 / rho,
+             road.cd * road.frontal_area_m2 + 2.0 * mass * road.w_s2_per_m2 * G_M_PER_S2 / rho,
+             cat["drag_cda_m2"]),
+            ("rotating_inertia", "inertial_mass_kg", "e", 1.0 / mass,
+             road.rotating_mass_factor, cat["rotating_share"])):
         lo, hi = bounds
         out.append(Candidate(name, "road_force",
                              [lin.variant("road_force", {"efficiency": eta}, (key,), [-inf],
                                           [inf])], 0,
-                             _bounds_check([(label, lambda p, k=key, s=scale: p[k] * s, lo, hi)]),
+                             _bounds_check([(f"{label} of the bus with it",
+                                             lambda p, k=key, s=scale, b=now: b + p[k] * s,
+                                             lo, hi)]),
                              f"road-load term {key}"))
+    # the road-load equation's three coefficients together (what a cumulative-fuel road-load
+    # fit may have bent to absorb a load it could not see): plausible as the bus's totals
+    f_lo, f_hi = cat["rolling_f"]
+    a_lo, a_hi = cat["drag_cda_m2"]
+    cda_now = road.cd * road.frontal_area_m2 + 2.0 * mass * road.w_s2_per_m2 * G_M_PER_S2 / rho
+    out.append(Candidate(
+        "road_load", "road_force",
+        [lin.variant("road_force", {"efficiency": eta},
+                     ("constant_n", "linear_n_s_per_m", "quadratic_n_s2_per_m2"),
+                     [-inf] * 3, [inf] * 3)], 0,
+        _bounds_check([("f of the bus with it",
+                        lambda p: road.f + p["constant_n"] / (mass * G_M_PER_S2), f_lo, f_hi),
+                       ("Cd A (m²) of the bus with it",
+                        lambda p: cda_now + 2.0 * p["quadratic_n_s2_per_m2"] / rho, a_lo, a_hi),
+                       ("speed term k (s/m) of the bus with it",
+                        lambda p: road.k_s_per_m + p["linear_n_s_per_m"] / (mass * G_M_PER_S2),
+                        cat["k_s_per_m"][0], cat["k_s_per_m"][1])]),
+        "ΔF = c0 + c1 v + c2 v² (the road-load equation's coefficients)"))
     return out
+
+
+def grade_candidates(lin: Linearisation, cfg: dict, eta: float, mass: float) -> list:
+    """Road grade from the GPS/VDS altitude (VDS SPN 580): smoothed altitude profiles (one
+    variant per smoothing length), and the altitude fused with the powertrain's energy
+    balance (:func:`fused_grade_fit`); both are grade profiles over distance."""
+    from identification.gap import altitude_bins, drive_distance_m, smoothed_grade_profile
+
+    cat = cfg["catalogue"]
+    ch = lin.channels
+    dist = drive_distance_m(ch["time_s"], ch["vehicle_speed_m_per_s"])
+    edges, alt, count = altitude_bins(dist, ch["altitude_m"], cat["grade_bin_m"])
+    if (count > 0).sum() < 3:
+        return [skipped("road_grade", "fewer than 3 distance intervals with an altitude")]
+    lo, hi = cat["grade_mass_share"]
+    variants = []
+    for L in cat["grade_smoothing_m"]:
+        centre, g = smoothed_grade_profile(edges, alt, L)
+        variants.append(lin.variant("road_force", {
+            "efficiency": eta, "grade_distance_m": [round(float(x), 2) for x in centre],
+            "grade_profile": [round(float(x), 5) for x in g]}, ("grade_mass_kg",),
+            [-np.inf], [np.inf]))
+    smooth = Candidate("road_grade", "road_force", variants, 1 if len(variants) > 1 else 0,
+                       _bounds_check([("grade mass / bus mass",
+                                       lambda p: p["grade_mass_kg"] / mass, lo, hi)]),
+                       "ΔF = m g sin(atan G), G from the smoothed GPS/VDS altitude over distance")
+    fused = Candidate("road_grade", "road_force", [], 0,
+                      _bounds_check([("largest grade", lambda p: max(abs(x) for x in
+                                                                     p["grade_profile"]),
+                                      0.0, cat["grade_max"])]),
+                      "ΔF = m g sin(atan G), G from the GPS/VDS altitude fused with the "
+                      "fuel residual (altitude within its error, smooth grade)")
+    fused.custom = lambda r, k: fused_grade_fit(lin, r, k, dist, eta, mass, cat)
+    return [fused, smooth]
+
+
+def fused_grade_fit(lin: Linearisation, r: np.ndarray, k: int, dist: np.ndarray, eta: float,
+                    mass: float, cat: dict) -> dict:
+    """The grade profile over distance intervals of ``grade_profile_step_m`` that best
+    explains both the altitude (bin means within ``gps_altitude_sigma_m``) and the fuel
+    residual (through the linearised road force m g G v / η), with grade changes from one
+    interval to the next within ``grade_change_sigma``: a Gaussian (Tikhonov) least squares
+    on the node altitudes z, G = Δz/Δs (road-grade estimation from the vehicle's energy
+    balance: Sahlholm & Johansson, Control Eng. Practice 18, 2010). Cross-validated with the
+    residual of the held-out blocks left out (the altitude is kept: it is an input)."""
+    from scipy import sparse
+
+    from identification.gap import altitude_bins, sensor_view
+    from identification.gap_tables import white_noise_level
+
+    step = float(cat["grade_profile_step_m"])
+    edges, alt, count = altitude_bins(dist, lin.channels["altitude_m"], step)
+    J = edges.size - 1
+    rows = np.clip(np.digitize(dist, edges) - 1, 0, J - 1)
+    v = np.nan_to_num(lin.channels["vehicle_speed_m_per_s"])
+    base = lin.gain * mass * G_M_PER_S2 * v / eta
+    M = np.zeros((v.size, J))
+    M[np.arange(v.size), rows] = base
+    M = np.apply_along_axis(lambda x: sensor_view(x, lin.drive, lin.cfg["dt_s"]), 0, M)
+    w = lin.windows
+    W = sparse.csr_matrix((1.0 / np.maximum(w.rows[w.index], 1), (w.index, np.arange(v.size))),
+                          shape=(w.count, v.size))
+    X = np.asarray((W @ M))[w.valid]
+    D = (np.eye(J, J + 1, 1) - np.eye(J, J + 1)) / step
+    ok = count > 0
+    H = 0.5 * (np.eye(J, J + 1) + np.eye(J, J + 1, 1))[ok]
+    y = alt[ok]
+    D1 = (np.eye(J - 1, J, 1) - np.eye(J - 1, J)) @ D
+    sr = max(white_noise_level(r), 1e-6)
+    sz, sg = float(cat["gps_altitude_sigma_m"]), float(cat["grade_change_sigma"])
+    A0 = H.T @ H / sz ** 2 + D1.T @ D1 / sg ** 2 + 1e-9 * np.eye(J + 1)
+    b0 = H.T @ y / sz ** 2
+    XD = X @ D
+    # The grade is a profile over distance: held-out chunks of 10 s interleaved along the
+    # route (the smoothness prior carries the neighbours' information, not the chunk's own).
+    folds = interleaved_folds(lin.windows, lin.drive, k, lin.cfg["window_s"])
+
+    def solve(mask):
+        A = A0 + XD[mask].T @ XD[mask] / sr ** 2
+        return np.linalg.solve(A, b0 + XD[mask].T @ r[mask] / sr ** 2), A
+
+    z, A = solve(np.ones(r.size, bool))
+    fit = XD @ z
+    pred = np.zeros(r.size)
+    gain = np.zeros(k)
+    rr = np.array([float(r[folds == f] @ r[folds == f]) for f in range(k)])
+    for f in range(k):
+        zf, _ = solve(folds != f)
+        pred[folds == f] = XD[folds == f] @ zf
+        e = r[folds == f] - pred[folds == f]
+        gain[f] = rr[f] - float(e @ e)
+    sse0, sse1 = float(r @ r), float((r - fit) @ (r - fit))
+    edf = float(np.trace(np.linalg.solve(A, XD.T @ XD))) / sr ** 2
+    grade = D @ z
+    cov = np.linalg.inv(A)
+    half = 1.96 * float(np.sqrt(np.mean(np.einsum("ij,jk,ik->i", D, cov, D))))
+    centre = 0.5 * (edges[1:] + edges[:-1])
+    n = r.size
+    return {"variant": None, "theta": grade,
+            "parameters": {"efficiency": eta, "grade_mass_kg": mass,
+                           "grade_distance_m": [round(float(x), 2) for x in centre],
+                           "grade_profile": [round(float(x), 5) for x in grade]},
+            "ci95_half_width": {"grade_profile_mean": half},
+            "sse_before": sse0, "sse_after": sse1,
+            "in_sample_improvement_pct": 100.0 * (1 - sse1 / sse0),
+            "cv_improvement_pct": 100.0 * float(gain.sum()) / sse0, "cv_t": diebold_mariano(r, pred),
+            "cv_fold_gain": gain.tolist(),
+            "delta_bic": float(n * math.log(max(sse1, 1e-12) / sse0) + edf * math.log(n)),
+            "fit": fit, "effective_parameters": edf}
 
 
 def _mass_variant(lin: Linearisation, base: dict, chans: dict, starts) -> Variant:

@@ -27,14 +27,16 @@ import numpy as np
 import polars as pl
 
 from acquisition.errors import InputError
+from identification.align import FrictionCurve, friction_bins
 
 #: Transient reasons, in the order they are judged (a sample gets the first that applies).
 REASONS = ("missing_signal", "engine_off", "fuel_cut", "shift", "transient_speed",
            "transient_torque")
 
 #: aligned.parquet columns the stage needs.
-NEEDED = ("time_s", "engine_speed_rpm", "engine_map_torque_nm", "actual_torque_pct",
-          "reference_torque_nm", "fuel_rate_g_per_h")
+NEEDED = ("time_s", "engine_speed_rpm", "engine_map_torque_nm", "engine_indicated_torque_nm",
+          "engine_friction_raw_torque_nm", "actual_torque_pct", "reference_torque_nm",
+          "fuel_rate_g_per_h")
 
 BIN_KEYS = ["speed_bin", "torque_bin"]
 
@@ -42,13 +44,27 @@ BIN_KEYS = ["speed_bin", "torque_bin"]
 @dataclass
 class PointStats:
     """Per-bin sufficient statistics: ``bins`` (speed_bin, torque_bin, n, time_s,
-    sum_speed_rpm, sum_torque_nm, sum_fuel_g_per_h, sum2_fuel_g_per_h), ``hist``
-    (speed_bin, torque_bin, fuel_q, count) and ``counts`` (samples per reason)."""
+    sum_speed_rpm, sum_indicated_torque_nm, sum_fuel_g_per_h, sum2_fuel_g_per_h), ``hist``
+    (speed_bin, torque_bin, fuel_q, count), ``friction`` (the reported friction per speed
+    bin, :func:`identification.align.friction_bins`) and ``counts`` (samples per reason).
+
+    The torque bins are over *indicated* torque (SPN 513 × SPN 544), which every recording
+    states on its own; the bare-engine torque of a bin, indicated − friction, is made in
+    :func:`bin_table` from the friction curve of the (merged) friction statistics, so that
+    the parts of a fleet bin exactly as their whole."""
 
     bins: pl.DataFrame
     hist: pl.DataFrame
+    friction: pl.DataFrame
     counts: dict = field(default_factory=dict)
     settings: dict = field(default_factory=dict)
+
+
+def stage_settings(settings) -> dict:
+    """The settings of the stage: [identification.points] with the friction curve's
+    ([identification.align.friction]) under ``friction``."""
+    return {**settings.section("identification.points"),
+            "friction": settings.section("identification.align.friction")}
 
 
 # ---- steady-state labels -----------------------------------------------------------------
@@ -87,7 +103,9 @@ def label_steady(aligned: pl.DataFrame, cfg: dict, dt_s: float | None = None) ->
                                     speed.rolling_min(**roll).alias("_speed_min"))
     n_rate, n_res = window_line(labelled["engine_speed_rpm"].to_numpy(), w, dt)
     ref_nm = labelled["reference_torque_nm"].to_numpy()
-    q_rate, q_res = window_line(labelled["engine_map_torque_nm"].to_numpy() / ref_nm * 100.0, w, dt)
+    # indicated torque, not the bare-engine torque: the friction curve that makes the latter
+    # belongs to the whole data set, the labels to each recording alone
+    q_rate, q_res = window_line(labelled["actual_torque_pct"].to_numpy(), w, dt)
     moving_speed = ~((np.abs(n_rate) <= cfg["max_speed_rate_rpm_per_s"])
                      & (n_res <= cfg["max_speed_residual_rpm"]))
     moving_torque = ~((np.abs(q_rate) <= cfg["max_torque_rate_pct_per_s"])
@@ -142,7 +160,7 @@ def accumulate(labelled: pl.DataFrame, cfg: dict, dt_s: float) -> PointStats:
             .agg(pl.len().cast(pl.Int64).alias("n"),
                  (pl.len() * dt_s).alias("time_s"),
                  pl.col("engine_speed_rpm").sum().alias("sum_speed_rpm"),
-                 pl.col("engine_map_torque_nm").sum().alias("sum_torque_nm"),
+                 pl.col("engine_indicated_torque_nm").sum().alias("sum_indicated_torque_nm"),
                  pl.col("fuel_rate_g_per_h").sum().alias("sum_fuel_g_per_h"),
                  (pl.col("fuel_rate_g_per_h") ** 2).sum().alias("sum2_fuel_g_per_h"))
             .sort(BIN_KEYS))
@@ -154,15 +172,20 @@ def accumulate(labelled: pl.DataFrame, cfg: dict, dt_s: float) -> PointStats:
     for r, k in reasons.iter_rows():
         if r is not None:
             counts["transient"][r] = int(k)
-    return PointStats(bins, hist, counts, dict(cfg))
+    running = labelled.filter(pl.col("engine_speed_rpm") >= cfg["min_engine_speed_rpm"])
+    friction = friction_bins(running["engine_speed_rpm"].to_numpy(),
+                             running["engine_friction_raw_torque_nm"].to_numpy(),
+                             cfg["friction"]["bin_rpm"])
+    return PointStats(bins, hist, friction, counts, dict(cfg))
 
 
 def steady_samples(labelled: pl.DataFrame, cfg: dict) -> pl.DataFrame:
     """The steady samples with their bin indices and quantised fuel (``fuel_q``)."""
     return (labelled.filter(pl.col("steady"))
-            .select("time_s", "engine_speed_rpm", "engine_map_torque_nm", "fuel_rate_g_per_h")
+            .select("time_s", "engine_speed_rpm", "engine_map_torque_nm",
+                    "engine_indicated_torque_nm", "fuel_rate_g_per_h")
             .with_columns(bin_index(pl.col("engine_speed_rpm"), cfg["speed_bin_rpm"]).alias("speed_bin"),
-                          bin_index(pl.col("engine_map_torque_nm"), cfg["torque_bin_nm"]).alias("torque_bin"),
+                          bin_index(pl.col("engine_indicated_torque_nm"), cfg["torque_bin_nm"]).alias("torque_bin"),
                           (pl.col("fuel_rate_g_per_h") / cfg["fuel_quantum_g_per_h"]).round()
                           .cast(pl.Int64).alias("fuel_q")))
 
@@ -173,7 +196,7 @@ def merge_points(parts: list[PointStats]) -> PointStats:
     counts added (the *reduce* step). The parts must share bin widths and fuel quantum."""
     if not parts:
         raise InputError("nothing to merge: no point statistics given")
-    keys = ("speed_bin_rpm", "torque_bin_nm", "fuel_quantum_g_per_h")
+    keys = ("speed_bin_rpm", "torque_bin_nm", "fuel_quantum_g_per_h", "friction")
     first = parts[0].settings
     for p in parts[1:]:
         for k in keys:
@@ -185,13 +208,15 @@ def merge_points(parts: list[PointStats]) -> PointStats:
             .agg([pl.col(c).sum() for c in sums]).sort(BIN_KEYS))
     hist = (pl.concat([p.hist for p in parts]).group_by([*BIN_KEYS, "fuel_q"])
             .agg(pl.col("count").sum()).sort([*BIN_KEYS, "fuel_q"]))
+    friction = (pl.concat([p.friction for p in parts]).group_by("friction_bin")
+                .agg(pl.col("n", "sum_speed_rpm", "sum_friction_nm").sum()).sort("friction_bin"))
     counts = {"samples": 0, "steady": 0, "transient": {r: 0 for r in REASONS}, "parts": len(parts)}
     for p in parts:
         counts["samples"] += p.counts.get("samples", 0)
         counts["steady"] += p.counts.get("steady", 0)
         for r, k in p.counts.get("transient", {}).items():
             counts["transient"][r] = counts["transient"].get(r, 0) + k
-    return PointStats(bins, hist, counts, dict(first))
+    return PointStats(bins, hist, friction, counts, dict(first))
 
 
 def _hist_median(hist: pl.DataFrame, value: str, keys: list[str]) -> pl.DataFrame:
@@ -206,24 +231,54 @@ def _hist_median(hist: pl.DataFrame, value: str, keys: list[str]) -> pl.DataFram
     return h.group_by(keys).agg(((first(lo.first()) + first(hi.first())) / 2).alias("median"))
 
 
+def _hist_trimmed_mean(hist: pl.DataFrame, value: str, keys: list[str], share: float) -> pl.DataFrame:
+    """Per group the mean of ``value`` weighted by ``count`` after cutting ``share`` of the
+    samples off each end (a sample straddling a cut counts by the part inside): robust like
+    the median, but unbiased on a quantised signal whose noise dithers it — the median of
+    LFE's 0.05 L/h steps is itself a step, off by up to half a step (≈ 21 g/h), which at idle
+    is a 1–2 % bias of the fuel map (Huber & Ronchetti, *Robust Statistics*, 2nd ed., §3.3)."""
+    h = (hist.sort([*keys, value])
+         .with_columns(pl.col("count").cum_sum().over(keys).alias("_hi"),
+                       pl.col("count").sum().over(keys).alias("_n"))
+         .with_columns((pl.col("_hi") - pl.col("count")).alias("_lo"),
+                       (pl.col("_n") * share).alias("_cut")))
+    inside = ((pl.min_horizontal(pl.col("_hi"), pl.col("_n") - pl.col("_cut"))
+               - pl.max_horizontal(pl.col("_lo"), pl.col("_cut"))).clip(0.0))
+    return (h.with_columns(inside.alias("_w"))
+            .group_by(keys)
+            .agg(((pl.col(value) * pl.col("_w")).sum() / pl.col("_w").sum()).alias("trimmed")))
+
+
 def bin_table(stats: PointStats) -> pl.DataFrame:
-    """Per bin: ``engine_speed_rpm`` and ``torque_nm`` (means), ``fuel_rate_g_per_h``
-    (median), ``mad_g_per_h`` (median absolute deviation, unscaled), ``n``, ``time_s``,
-    plus ``fuel_mean_g_per_h`` and ``fuel_std_g_per_h`` from the sums; medians exact to the
-    fuel quantum."""
+    """Per bin: ``engine_speed_rpm`` (mean), ``torque_nm`` (the bare engine's: mean indicated
+    torque − the friction curve of the statistics' friction bins at the mean speed),
+    ``indicated_torque_nm`` (mean), ``fuel_rate_g_per_h`` (the
+    trimmed mean, ``fuel_trim_share`` off each end: the value the fuel map is fitted to),
+    ``fuel_median_g_per_h``, ``mad_g_per_h`` (median absolute deviation, unscaled), ``n``,
+    ``time_s``, plus ``fuel_mean_g_per_h`` and ``fuel_std_g_per_h`` from the sums; medians
+    and trimmed means exact to the fuel quantum."""
     q = stats.settings["fuel_quantum_g_per_h"]
+    fc = stats.settings["friction"]
+    curve = FrictionCurve(fc["degree"], fc["min_samples"]).fit(stats.friction)
     med = _hist_median(stats.hist, "fuel_q", BIN_KEYS)
+    trimmed = _hist_trimmed_mean(stats.hist, "fuel_q", BIN_KEYS, stats.settings["fuel_trim_share"])
     dev = (stats.hist.join(med, on=BIN_KEYS)
            .with_columns((pl.col("fuel_q") - pl.col("median")).abs().alias("dev")))
     mad = _hist_median(dev.select(*BIN_KEYS, "dev", "count"), "dev", BIN_KEYS)
     b = stats.bins
     mean = pl.col("sum_fuel_g_per_h") / pl.col("n")
     var = (pl.col("sum2_fuel_g_per_h") - pl.col("n") * mean ** 2) / (pl.col("n") - 1)
+    speed = (b["sum_speed_rpm"] / b["n"]).to_numpy()
+    b = b.with_columns(pl.Series("_friction", curve.predict(speed)))
     return (b.join(med, on=BIN_KEYS).join(mad.rename({"median": "mad"}), on=BIN_KEYS)
+            .join(trimmed, on=BIN_KEYS)
             .select(*BIN_KEYS,
                     (pl.col("sum_speed_rpm") / pl.col("n")).alias("engine_speed_rpm"),
-                    (pl.col("sum_torque_nm") / pl.col("n")).alias("torque_nm"),
-                    (pl.col("median") * q).alias("fuel_rate_g_per_h"),
+                    (pl.col("sum_indicated_torque_nm") / pl.col("n") - pl.col("_friction"))
+                    .alias("torque_nm"),
+                    (pl.col("sum_indicated_torque_nm") / pl.col("n")).alias("indicated_torque_nm"),
+                    (pl.col("trimmed") * q).alias("fuel_rate_g_per_h"),
+                    (pl.col("median") * q).alias("fuel_median_g_per_h"),
                     (pl.col("mad") * q).alias("mad_g_per_h"),
                     "n", "time_s",
                     mean.alias("fuel_mean_g_per_h"),
@@ -247,6 +302,7 @@ def write_points(stats: PointStats, folder: Path, samples: pl.DataFrame | None =
     folder.mkdir(parents=True, exist_ok=True)
     stats.bins.write_parquet(folder / "bins.parquet")
     stats.hist.write_parquet(folder / "hist.parquet")
+    stats.friction.write_parquet(folder / "friction.parquet")
     if samples is not None:
         samples.write_parquet(folder / "samples.parquet")
 
@@ -256,13 +312,14 @@ def read_points(folder: str | Path) -> PointStats:
     import json
 
     folder = Path(folder)
-    for name in ("bins.parquet", "hist.parquet", "points.json"):
+    for name in ("bins.parquet", "hist.parquet", "friction.parquet", "points.json"):
         if not (folder / name).is_file():
             raise InputError(f"no {name}: not a folder written by busmap points", path=folder)
     try:
         doc = json.loads((folder / "points.json").read_text())
         return PointStats(pl.read_parquet(folder / "bins.parquet"),
                           pl.read_parquet(folder / "hist.parquet"),
+                          pl.read_parquet(folder / "friction.parquet"),
                           doc.get("counts", {}), doc.get("settings", {}))
     except Exception as err:  # a truncated or foreign file
         raise InputError(f"unreadable points files: {err}", path=folder) from None

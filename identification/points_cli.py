@@ -29,11 +29,11 @@ def points_command(sub) -> None:
 def run(args) -> int:
     from identification.align_cli import _relative, stage_json, write_json
     from identification.points import (bin_table, coverage, merge_points, points, read_points,
-                                       write_points)
+                                       stage_settings, write_points)
 
     started = time.perf_counter()
     settings = Settings.load(args.config)
-    cfg = settings.section("identification.points")
+    cfg = stage_settings(settings)
     out = Path(args.output)
     if (args.aligned is None) == (args.merge is None):
         raise InputError("give either aligned.parquet or --merge DIR ...", path=out)

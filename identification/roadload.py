@@ -28,8 +28,9 @@ Three estimates, each from other signals:
   ``"cumulative"`` takes the paper's sum literally. Each residual costs a
   simulation of the whole drive and the fuel is close to linear in (f, k, w) (the map's
   Willans line), so it is solved by Gauss-Newton steps on a forward-difference Jacobian
-  (~4 simulations a step, where :func:`scipy.optimize.least_squares` took 30 without
-  converging), clipped to the bounds. A city drive rarely determines all three: 1, v and
+  taken once at the start (chord method: 4 simulations, then one a step, where
+  :func:`scipy.optimize.least_squares` took 30 without converging), with an active set
+  for the bounds. A city drive rarely determines all three: 1, v and
   v² over 0-60 km/h are nearly collinear in the cumulative fuel, and the weakest direction
   then only amplifies model error (grade, efficiencies) into k and w. The step is
   therefore taken through the truncated SVD of the Jacobian (:func:`truncated_step`):
@@ -313,9 +314,28 @@ class CumulativeFuelFit:
             jac[:, j] = (residuals(probe) - resid) / h
         return jac
 
+    def _bounded_step(self, jac, resid, theta, lo, hi) -> np.ndarray:
+        """The truncated Gauss-Newton step with an active set: a parameter the step would
+        carry past a bound is put on it, and the others are solved again with it fixed."""
+        step, self.rank_, self.singular_values_, self.held_ = truncated_step(
+            jac, resid, self.max_condition)
+        fixed = np.zeros(len(theta), bool)
+        for _ in range(len(theta)):
+            over = ~fixed & ((theta + step < lo - 1e-15) | (theta + step > hi + 1e-15))
+            if not over.any():
+                break
+            fixed |= over
+            step = np.where(fixed, np.clip(theta + step, lo, hi) - theta, step)
+            if fixed.all():
+                break
+            r_fixed = resid + jac[:, fixed] @ step[fixed]
+            sub, *_ = truncated_step(jac[:, ~fixed], r_fixed, self.max_condition)
+            step[~fixed] = sub
+        return step
+
     def fit(self, bus, cycle, recorded_time_s: np.ndarray, recorded_cum_g: np.ndarray,
             x0) -> "CumulativeFuelFit":
-        from scipy import optimize, stats
+        from scipy import stats
 
         self.bus_ = bus
         t_end = min(float(cycle.time_s[-1]), float(recorded_time_s[-1]))
@@ -340,11 +360,12 @@ class CumulativeFuelFit:
         theta, resid = start, residuals(start)
         self.initial_ = cumulative[start.tobytes()] + self.recorded_
         nfev, self.success_, self.message_ = 1, False, "iteration limit reached"
+        # Chord method: the Jacobian of the start is kept (the fuel is near-linear in the
+        # parameters), so each further step costs one simulation, not four.
+        jac = self._jacobian(residuals, theta, resid, lo, hi)
+        nfev += 3
         for _ in range(self.max_iterations):
-            jac = self._jacobian(residuals, theta, resid, lo, hi)
-            nfev += 3
-            step, self.rank_, self.singular_values_, self.held_ = truncated_step(
-                jac, resid, self.max_condition)
+            step = self._bounded_step(jac, resid, theta, lo, hi)
             trial = np.clip(theta + step, lo, hi)
             r_trial = residuals(trial)
             nfev += 1
@@ -553,69 +574,46 @@ def _rel(path: Path, out: Path) -> str:
     return path.relative_to(out).as_posix()
 
 
-def run_stage(out: str | Path, cfg: dict, assumed: dict, aligned: Path | None = None,
-              road: Path | None = None, bus_toml: Path | None = None,
-              output: Path | None = None) -> dict:
-    """Read OUT's aligned.parquet, road.parquet (when there), bus.toml and maps; fit; write
-    OUT/roadload/roadload.json and plots; set bus.toml's [vehicle] road load (and mass
-    when estimated) as identified. Returns the stage document."""
-    from identification.road import read_road
-    from simulation.bus import load_bus
-
-    started = time.monotonic()
-    out = Path(out)
-    aligned = aligned or out / "aligned.parquet"
-    bus_toml = bus_toml or out / "bus.toml"
-    output = output or out / "roadload"
-    road = road if road is not None else (out / "road.parquet" if (out / "road.parquet").is_file()
-                                          else None)
-    df, _ = read_aligned(aligned)
-    if not bus_toml.is_file():
-        raise InputError("no bus file (run `busmap maps` first)", path=bus_toml)
-    bus = load_bus(bus_toml)
-    road_df = read_road(road) if road is not None else None
-    output.mkdir(parents=True, exist_ok=True)
-    inputs = [p for p in (aligned, road, bus_toml) if p is not None]
-    inputs = [_rel(p.resolve(), out.resolve()) if p.resolve().is_relative_to(out.resolve())
-              else p.name for p in inputs]
-    ident: dict = {}
-    nid: list[dict] = []
-    counts: dict = {"rows": df.height}
-    plots: list[dict] = []
-
-    t = col(df, "time_s")
-    grade, grade_source = grade_along(t, road_df, col(df, "pitch_deg"))
-    ident["grade_source"] = grade_source
-    if road_df is None:
-        nid.append({"what": "grade from road.parquet", "why": f"no road.parquet; grade: "
-                                                             f"{grade_source}"})
-
-    # mass: VW per segment, else the force balance
+def _mass(df: pl.DataFrame, bus, grade: np.ndarray, cfg: dict, ident: dict, nid: list
+          ) -> tuple[float, dict | None, dict | None, bool]:
+    """(mass kg, its document, the force balance, estimated?): VW per segment, else the
+    force balance, else bus.toml's mass (said so)."""
     vw = vw_mass(df, cfg)
     balance = force_balance(df, bus, grade, cfg)
-    mass_estimated = False
+    if balance is not None:
+        ident["force_balance"] = {k: balance[k] for k in (
+            "median", "std_error_kg", "segments", "global_fit_kg", "road_load_n", "samples",
+            "acceleration_samples")}
     if vw is not None:
-        mass = vw
-        mass_kg = vw["median"]
+        mass, estimated = vw, False
     elif balance is not None:
-        mass, mass_kg, mass_estimated = balance, balance["median"], True
+        mass, estimated = balance, True
         nid.append({"what": "mass from VW", "why": "no VW axle weights (PGN 65258): mass "
                                                    "estimated from the force balance"})
     else:
-        mass, mass_kg = None, bus.road.mass_kg
-        nid.append({"what": "mass", "why": "no VW axle weights and too few accelerations with "
-                                           "the lockup closed for the force balance; bus.toml's "
-                                           "mass kept"})
-    ident["mass_kg"] = (None if mass is None else
-                        {"value": mass_kg, "source": mass["source"], "segments": mass["segments"],
-                         "std_error_kg": mass.get("std_error_kg"),
-                         "per_segment": mass["per_segment"]})
-    if balance is not None:
-        ident["force_balance"] = {k: balance[k] for k in ("median", "std_error_kg", "segments",
-                                                          "global_fit_kg", "road_load_n",
-                                                          "samples", "acceleration_samples")}
-    bus = bus.with_mass(mass_kg)
+        nid.append({"what": "mass", "why": "no VW axle weights (PGN 65258) and too few "
+                                           "accelerations with the lockup closed for the force "
+                                           "balance; bus.toml's mass kept"})
+        ident["mass_kg"] = None
+        return bus.road.mass_kg, None, balance, False
+    ident["mass_kg"] = {"value": mass["median"], "source": mass["source"],
+                        "segments": mass["segments"], "std_error_kg": mass.get("std_error_kg"),
+                        "per_segment": mass["per_segment"]}
+    return mass["median"], mass, balance, estimated
 
+
+def _why_no_fit(df: pl.DataFrame) -> str | None:
+    for column, what in (("vehicle_speed_m_per_s", "no CCVS frames (PGN 65265): no speed trace"),
+                         ("fuel_rate_g_per_h", "no LFE frames (PGN 65266): no recorded fuel")):
+        if int(np.isfinite(col(df, column)).sum()) < 2:
+            return what
+    return None
+
+
+def _fuel_fit(df: pl.DataFrame, bus, grade: np.ndarray, cfg: dict, assumed: dict,
+              counts: dict) -> tuple[CumulativeFuelFit, dict]:
+    """The cumulative-fuel fit and its part of ``identified``."""
+    t = col(df, "time_s")
     cum, filled = cumulative_fuel_g(t, col(df, "fuel_rate_g_per_h"))
     counts["fuel_samples_bridged"] = filled
     cycle = recorded_cycle(df, grade, cfg["stop_speed_m_per_s"])
@@ -628,65 +626,75 @@ def run_stage(out: str | Path, cfg: dict, assumed: dict, aligned: Path | None = 
     x0 = [float(assumed["rolling_resistance_f"]), float(assumed["k_s_per_m"]),
           float(assumed["w_s2_per_m2"])]
     fit.fit(bus, cycle, t - t[0], cum, x0)
+    counts["simulations"] = fit.nfev_
     rho = bus.ambient.air_density_kg_per_m3
     cda = bus.road.cd * bus.road.frontal_area_m2
     speeds = np.asarray(cfg["report_speeds_km_per_h"], float) / KMH_PER_MS
-    force = fit.predict(speeds)
-    fsd = fit.force_std_n(speeds)
-    statements = identifiability(fit, cfg["max_correlation"], cfg["max_condition"])
-    ident["fuel_fit"] = {
+    force, fsd = fit.predict(speeds), fit.force_std_n(speeds)
+    part = {"fuel_fit": {
         "f": fit.f_, "k_s_per_m": fit.k_s_per_m_, "w_s2_per_m2": fit.w_s2_per_m2_,
         "ci": fit.ci_, "confidence": cfg["confidence"], "std_error": fit.std_error_,
         "correlation": fit.correlation_.tolist(), "condition_number": fit.condition_number_,
-        "residual_autocorrelation": fit.autocorrelation_,
-        "active_bounds": fit.active_bounds_,
+        "residual_autocorrelation": fit.autocorrelation_, "active_bounds": fit.active_bounds_,
         "fuel_rms_g": fit.fuel_rms_g_, "fuel_final_diff_g": fit.fuel_final_diff_g_,
         "fuel_final_diff_initial_g": float(fit.initial_[-1] - fit.recorded_[-1]),
         "recorded_fuel_g": float(fit.recorded_[-1]), "r2": fit.score(),
         "simulations": fit.nfev_, "converged": fit.success_, "message": fit.message_,
+        "assumed_start": dict(zip(fit.names, x0)),
         "cd_a_m2_held": cda, "air_density_kg_per_m3": rho,
-        "quadratic_n_s2_per_m2": mass_kg * G_M_PER_S2 * fit.w_s2_per_m2_ + 0.5 * rho * cda,
+        "quadratic_n_s2_per_m2": bus.road.mass_kg * G_M_PER_S2 * fit.w_s2_per_m2_ + 0.5 * rho * cda,
         "objective": cfg["objective"], "rank": fit.rank_,
         "singular_values": fit.singular_values_.tolist(), "held_directions": fit.held_,
         "method": "seed 002 §2.3: least squares of simulated − recorded cumulative fuel "
-                  f"({cfg['objective']}; busmap bus model, backward, OUT/bus.toml)"}
-    ident["road_load_force_n"] = [
-        {"speed_km_per_h": float(s * KMH_PER_MS), "force_n": float(f),
-         "ci_n": [float(f - fit.t_quantile_ * d), float(f + fit.t_quantile_ * d)]}
-        for s, f, d in zip(speeds, force, fsd)]
-    ident["cannot_tell_apart"] = statements
-    coast = coasting_check(df, bus, mass_kg, grade, cfg, fit)
-    ident["coasting_check"] = coast
-    if coast["status"] != "ok":
-        nid.append({"what": "coasting check", "why": coast["why"]})
-    counts["coasting"] = coast["counts"]
-    counts["simulations"] = fit.nfev_
+                  f"({cfg['objective']}; busmap bus model, backward, OUT/bus.toml)"},
+        "road_load_force_n": [
+            {"speed_km_per_h": float(kmh), "force_n": float(f),
+             "ci_n": [float(f - fit.t_quantile_ * d), float(f + fit.t_quantile_ * d)]}
+            for kmh, f, d in zip(cfg["report_speeds_km_per_h"], force, fsd)],
+        "cannot_tell_apart": identifiability(fit, cfg["max_correlation"], cfg["max_condition"])}
+    return fit, part
 
-    # bus.toml: identified values in, their provenance with them
-    cite = (f"identified: roadload.json fuel_fit (cumulative fuel, seed 002 §2.3; "
-            f"{cfg['confidence']:.0%} CI")
+
+def _write_bus(bus_toml: Path, fit: CumulativeFuelFit, mass_kg: float, estimated: bool,
+               confidence: float) -> list[str]:
+    """Set the identified values in bus.toml with their provenance; the keys set."""
+    cite = f"identified: roadload.json fuel_fit (cumulative fuel, seed 002 §2.3; {confidence:.0%} CI"
     values = {"f": fit.f_, "k_s_per_m": fit.k_s_per_m_, "w_s2_per_m2": fit.w_s2_per_m2_}
     prov = {k: f"{cite} {fit.ci_[k][0]:.4g} … {fit.ci_[k][1]:.4g})" for k in values}
     prov["cd"] = ("assumed: pipeline.toml [identification.assumed] cd (w and Cd·A cannot be "
                   "told apart: the v² term the data tell is in w_s2_per_m2)")
     prov["frontal_area_m2"] = ("assumed: pipeline.toml [identification.assumed] frontal_area_m2 "
                                "(held with cd; see w_s2_per_m2)")
-    if mass_estimated:
+    if estimated:
         values["mass_kg"] = mass_kg
         prov["mass_kg"] = ("identified: roadload.json mass_kg (force balance in accelerations, "
                            "(SPN 513 − 514) × SPN 544, ETC1 ratio, CCVS)")
     update_bus_toml(bus_toml, values, prov)
-    ident["bus_toml_updated"] = sorted(values)
+    return sorted(values)
 
-    max_speed = float(np.nanpercentile(col(df, "vehicle_speed_m_per_s"), 99.5))
-    assumed_force = lambda v: road_load_force_n(v, mass_kg, x0[0], x0[1], x0[2], cda, rho)  # noqa: E731
-    for name, title, draw in (
-            ("fuel.png", "Cumulative fuel: recorded and simulated", lambda p: plot_fuel(fit, p)),
-            ("force.png", "Road-load force against speed",
-             lambda p: plot_force(fit, balance, coast, assumed_force,
-                                  max(max_speed, speeds.max()), p)),
-            ("mass.png", "Mass per stop-to-stop segment",
-             (lambda p: plot_mass(mass, p)) if mass is not None else None)):
+
+def _plots(output: Path, fit, balance, coast, mass, mass_kg, cfg, assumed, bus, df, counts
+           ) -> list[dict]:
+    plots = []
+    speeds = np.asarray(cfg["report_speeds_km_per_h"], float) / KMH_PER_MS
+    rho = bus.ambient.air_density_kg_per_m3
+    cda = bus.road.cd * bus.road.frontal_area_m2
+    x0 = (float(assumed["rolling_resistance_f"]), float(assumed["k_s_per_m"]),
+          float(assumed["w_s2_per_m2"]))
+    v_top = float(np.nanpercentile(col(df, "vehicle_speed_m_per_s"), 99.5))
+
+    def assumed_force(v):
+        return road_load_force_n(v, mass_kg, *x0, cda, rho)
+
+    todo = [("mass.png", "Mass per stop-to-stop segment",
+             (lambda p: plot_mass(mass, p)) if mass is not None else None)]
+    if fit is not None:
+        todo = [("fuel.png", "Cumulative fuel: recorded and simulated",
+                 lambda p: plot_fuel(fit, p)),
+                ("force.png", "Road-load force against speed",
+                 lambda p: plot_force(fit, balance, coast, assumed_force,
+                                      max(v_top, speeds.max()), p))] + todo
+    for name, title, draw in todo:
         if draw is None:
             continue
         try:
@@ -694,7 +702,65 @@ def run_stage(out: str | Path, cfg: dict, assumed: dict, aligned: Path | None = 
             plots.append({"file": f"{output.name}/{name}", "title": title})
         except (ValueError, RuntimeError) as err:
             counts.setdefault("plot_errors", []).append(f"{name}: {err}")
-    doc = stage_document("roadload", inputs, cfg, ident, nid, counts, plots, started,
-                         ["mass_kg", "fuel_fit", "coasting_check"])
+    return plots
+
+
+def run_stage(out: str | Path, cfg: dict, assumed: dict, aligned: Path | None = None,
+              road: Path | None = None, bus_toml: Path | None = None,
+              output: Path | None = None) -> dict:
+    """Read OUT's aligned.parquet, road.parquet (when there), bus.toml and maps; fit; write
+    OUT/roadload/roadload.json and plots; set bus.toml's [vehicle] road load (and mass
+    when estimated) as identified. Returns the stage document. Without bus.toml, speed or
+    fuel the JSON says what could not be identified and why."""
+    from identification.road import read_road
+    from simulation.bus import load_bus
+
+    started = time.monotonic()
+    out = Path(out)
+    aligned = aligned or out / "aligned.parquet"
+    bus_toml = bus_toml or out / "bus.toml"
+    output = output or out / "roadload"
+    if road is None and (out / "road.parquet").is_file():
+        road = out / "road.parquet"
+    df, _ = read_aligned(aligned)
+    road_df = read_road(road) if road is not None else None
+    output.mkdir(parents=True, exist_ok=True)
+    inputs = [p for p in (aligned, road, bus_toml) if p is not None and p.is_file()]
+    inputs = [_rel(p.resolve(), out.resolve()) if p.resolve().is_relative_to(out.resolve())
+              else p.name for p in inputs]
+    ident: dict = {}
+    nid: list[dict] = []
+    counts: dict = {"rows": df.height}
+    essential = ["mass_kg", "fuel_fit"]
+    if not bus_toml.is_file():
+        nid.append({"what": "mass, f, k, w", "why": f"no {bus_toml.name}: the maps stage wrote "
+                                                    "no bus file (no fuel map or full-load curve)"})
+        doc = stage_document("roadload", inputs, cfg, ident, nid, counts, [], started, essential)
+        write_json(doc, output / "roadload.json")
+        return doc
+    bus = load_bus(bus_toml)
+    grade, ident["grade_source"] = grade_along(col(df, "time_s"), road_df, col(df, "pitch_deg"))
+    if road_df is None:
+        nid.append({"what": "grade from road.parquet",
+                    "why": f"no road.parquet; grade: {ident['grade_source']}"})
+    mass_kg, mass, balance, estimated = _mass(df, bus, grade, cfg, ident, nid)
+    bus = bus.with_mass(mass_kg)
+    fit = None
+    why = _why_no_fit(df)
+    if why is None:
+        fit, part = _fuel_fit(df, bus, grade, cfg, assumed, counts)
+        ident.update(part)
+        ident["bus_toml_updated"] = _write_bus(bus_toml, fit, mass_kg, estimated,
+                                               cfg["confidence"])
+    else:
+        ident["fuel_fit"] = None
+        nid.append({"what": "f, k, w (cumulative fuel)", "why": why})
+    coast = coasting_check(df, bus, mass_kg, grade, cfg, fit)
+    ident["coasting_check"] = coast
+    counts["coasting"] = coast["counts"]
+    if coast["status"] != "ok":
+        nid.append({"what": "coasting check", "why": coast["why"]})
+    plots = _plots(output, fit, balance, coast, mass, mass_kg, cfg, assumed, bus, df, counts)
+    doc = stage_document("roadload", inputs, cfg, ident, nid, counts, plots, started, essential)
     write_json(doc, output / "roadload.json")
     return doc

@@ -51,22 +51,24 @@ def summary(doc: dict) -> str:
         se = m.get("std_error_kg")
         lines.append(f"  mass {m['value']:.0f} kg" + (f" ± {se:.0f}" if se else "")
                      + f" over {m['segments']} segments ({m['source'].split(':')[0]})")
-    fit = ident["fuel_fit"]
-    ci = fit["ci"]
-    lines.append(f"  f {fit['f']:.5f} [{ci['f'][0]:.5f}, {ci['f'][1]:.5f}]  "
-                 f"k {fit['k_s_per_m']:.3g} s/m [{ci['k_s_per_m'][0]:.3g}, {ci['k_s_per_m'][1]:.3g}]  "
-                 f"w {fit['w_s2_per_m2']:.3g} s²/m² [{ci['w_s2_per_m2'][0]:.3g}, "
-                 f"{ci['w_s2_per_m2'][1]:.3g}]")
-    lines.append(f"  cumulative fuel: {fit['recorded_fuel_g']:.0f} g recorded, end difference "
-                 f"{fit['fuel_final_diff_initial_g']:+.0f} g assumed -> {fit['fuel_final_diff_g']:+.0f} g "
-                 f"fitted ({fit['simulations']} simulations)")
-    lines.append("  road load: " + ", ".join(
-        f"{r['speed_km_per_h']:.0f} km/h {r['force_n']:.0f} N" for r in ident["road_load_force_n"]))
-    coast = ident["coasting_check"]
-    if coast["status"] == "ok":
+    fit = ident.get("fuel_fit")
+    if fit:
+        ci = fit["ci"]
+        lines.append(f"  f {fit['f']:.5f} [{ci['f'][0]:.5f}, {ci['f'][1]:.5f}]  "
+                     f"k {fit['k_s_per_m']:.3g} s/m [{ci['k_s_per_m'][0]:.3g}, "
+                     f"{ci['k_s_per_m'][1]:.3g}]  w {fit['w_s2_per_m2']:.3g} s²/m² "
+                     f"[{ci['w_s2_per_m2'][0]:.3g}, {ci['w_s2_per_m2'][1]:.3g}]")
+        lines.append(f"  cumulative fuel: {fit['recorded_fuel_g']:.0f} g recorded, end "
+                     f"difference {fit['fuel_final_diff_initial_g']:+.0f} g assumed -> "
+                     f"{fit['fuel_final_diff_g']:+.0f} g fitted ({fit['simulations']} simulations)")
+        lines.append("  road load: " + ", ".join(
+            f"{r['speed_km_per_h']:.0f} km/h {r['force_n']:.0f} N"
+            for r in ident["road_load_force_n"]))
+    coast = ident.get("coasting_check") or {}
+    if coast.get("status") == "ok":
         lines.append(f"  coasting check: {len(coast['bins'])} speed bins, largest difference "
                      f"{coast['max_abs_diff_pct']:.1f} % ({'agrees' if coast['agrees'] else 'disagrees'})")
-    for s in ident["cannot_tell_apart"]:
+    for s in ident.get("cannot_tell_apart", []):
         lines.append(f"  {s}")
     for item in doc["not_identified"]:
         lines.append(f"  not identified: {item['what']}: {item['why']}")

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from acquisition.errors import BusmapError
+from acquisition.errors import BusmapError, InputError
 from identification.report import RUN_LOG
 
 
@@ -66,7 +66,7 @@ STAGES = {s.name: s for s in (
                                     str(out / "road")],
           ("aligned.parquet",), "road/road.json"),
     Stage("roadload", lambda rec, out: ["roadload", str(out)],
-          ("aligned.parquet", "bus.toml"), "roadload/roadload.json"),
+          ("aligned.parquet",), "roadload/roadload.json"),
     # the grade when the road stage wrote it (else fuelmodel says it assumed a level road)
     Stage("fuelmodel", lambda rec, out: ["fuelmodel", str(out / "aligned.parquet"), "-o",
                                          str(out / "fuelmodel")]
@@ -114,6 +114,20 @@ def _status_of(out: Path, stage: Stage) -> str:
         return "unreadable_output"
 
 
+def _not_identified(out: Path, stage: Stage, why: str) -> str:
+    """Write the stage's JSON as ``not_identified`` with ``why`` when it wrote none."""
+    path = out / stage.writes
+    if path.suffix != ".json" or path.exists() or stage.name == "decode":
+        return "error"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    doc = {"stage": stage.name, "version": 1, "inputs": [], "settings": {},
+           "status": "not_identified", "identified": {},
+           "not_identified": [{"what": f"everything of {stage.name}", "why": why}],
+           "counts": {}, "plots": [], "elapsed_s": 0.0}
+    path.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+    return "not_identified"
+
+
 def run_stage(parser, stage: Stage, recording: Path, out: Path, config: str | None,
               dem: Path | None = None) -> dict:
     """Run one stage through its command; its output goes to OUT/logs/<stage>.txt."""
@@ -131,6 +145,11 @@ def run_stage(parser, stage: Stage, recording: Path, out: Path, config: str | No
         entry["status"] = _status_of(out, stage) if code == 0 else "error"
         if code:
             entry["error"] = f"exit status {code}"
+    except InputError as exc:
+        # The stage's input lacks what it needs (a message, a file): as the contract of
+        # docs/identification.md asks, the run folder gets its JSON saying so.
+        entry.update(status=_not_identified(out, stage, str(exc)))
+        entry["error"] = str(exc)
     except BusmapError as exc:
         entry.update(status="error", error=str(exc))
     except SystemExit as exc:  # argparse refused the arguments
@@ -216,7 +235,7 @@ def print_where(out: Path, log: dict, stream=sys.stdout) -> None:
 STAGE_SETTINGS = {
     "decode": ("decode",),
     "align": ("identification.align", "identification.assumed"),
-    "points": ("identification.points",),
+    "points": ("identification.points", "identification.align.friction"),
     "outliers": ("identification.outliers",),
     "torque": ("identification.torque", "identification.assumed"),
     "fuelmap": ("identification.fuelmap",),

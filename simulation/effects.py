@@ -268,9 +268,32 @@ def air_compressor_power_w(engine_speed_rpm, channels=None, *, loaded_power_w, r
     return np.where(_running(n), power, 0.0)
 
 
+PROFILE_GRADE_CHANNEL = "grade_from_profile"
+
+
+def _road_prepare(channels, *, grade_distance_m=(), grade_profile=(),
+                  speed_channel="vehicle_speed_m_per_s", time_channel="time_s", **_):
+    """The grade of a profile over distance (``grade_profile`` at ``grade_distance_m`` from
+    the drive's start) at each sample: distance = ∫ v dt of the speed channel."""
+    if not len(grade_profile) or PROFILE_GRADE_CHANNEL in channels:
+        return channels
+    need = [c for c in (time_channel, speed_channel) if c not in channels]
+    if need:
+        raise BusmapError(f"the cycle has no channel(s) {', '.join(need)} (a grade profile "
+                          "over distance needs them)")
+    t = np.asarray(channels[time_channel], float)
+    v = np.nan_to_num(np.asarray(channels[speed_channel], float))
+    dist = np.concatenate(([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))))
+    out = dict(channels)
+    out[PROFILE_GRADE_CHANNEL] = np.interp(dist, np.asarray(grade_distance_m, float),
+                                           np.asarray(grade_profile, float))
+    return out
+
+
 def road_force_power_w(engine_speed_rpm, channels=None, *, efficiency, constant_n=0.0,
                        linear_n_s_per_m=0.0, quadratic_n_s2_per_m2=0.0, inertial_mass_kg=0.0,
-                       grade_mass_kg=0.0, grade_channel="road_grade", segment_start_s=(),
+                       grade_mass_kg=0.0, grade_channel="road_grade", grade_distance_m=(),
+                       grade_profile=(), segment_start_s=(),
                        segment_mass_kg=(), rolling_f=0.0, rotating_mass_factor=0.0,
                        speed_channel="vehicle_speed_m_per_s",
                        acceleration_channel="acceleration_m_per_s2", time_channel="time_s"
@@ -279,8 +302,11 @@ def road_force_power_w(engine_speed_rpm, channels=None, *, efficiency, constant_
     + m_i a + m_g g sin(atan G) + Δm(t) (g (f cos θ + sin θ) + (1 + e) a), Δm(t) the extra
     mass of the stop-to-stop segment (passengers; segments start at ``segment_start_s``);
     P = ΔF v / η when it loads the engine, ΔF v η when it drives it (road-load equation of
-    Yılmazlar & Taymaz 2024 Eq. 3; grade G from an altitude or DEM channel). W."""
+    Yılmazlar & Taymaz 2024 Eq. 3). The grade G is a channel, or a profile over distance
+    (``grade_profile`` at ``grade_distance_m``, e.g. from the altitude). W."""
     n = np.asarray(engine_speed_rpm, float)
+    if len(grade_profile):
+        grade_channel = PROFILE_GRADE_CHANNEL
     v = np.nan_to_num(_channel(channels, speed_channel, n))
     force = float(constant_n) + float(linear_n_s_per_m) * v + float(quadratic_n_s2_per_m2) * v * v
     a = None
@@ -323,6 +349,9 @@ def _check_segments(p: dict) -> None:
         raise ValueError("segment_start_s must increase strictly")
     if not 0 < float(p["efficiency"]) <= 1:
         raise ValueError("efficiency must be in (0, 1]")
+    d, g = p.get("grade_distance_m", ()), p.get("grade_profile", ())
+    if len(d) != len(g) or (len(d) and np.any(np.diff(np.asarray(d, float)) <= 0)):
+        raise ValueError("grade_distance_m (increasing) and grade_profile need the same length")
 
 
 register_form("fan_cubic", fan_cubic_power_w, required=("power_w", "n0_rpm"),
@@ -340,9 +369,10 @@ register_form("gated_power", gated_power_w, required=("power_w", "channel"),
               optional=("low", "high"))
 register_form("road_force", road_force_power_w, required=("efficiency",),
               optional=("constant_n", "linear_n_s_per_m", "quadratic_n_s2_per_m2",
-                        "inertial_mass_kg", "grade_mass_kg", "grade_channel", "segment_start_s",
-                        "segment_mass_kg", "rolling_f", "rotating_mass_factor", "speed_channel",
-                        "acceleration_channel", "time_channel"), check=_check_segments)
+                        "inertial_mass_kg", "grade_mass_kg", "grade_channel", "grade_distance_m",
+                        "grade_profile", "segment_start_s", "segment_mass_kg", "rolling_f",
+                        "rotating_mass_factor", "speed_channel", "acceleration_channel",
+                        "time_channel"), check=_check_segments, prepare=_road_prepare)
 
 
 # ---- an effect ------------------------------------------------------------------------------

@@ -528,6 +528,8 @@ def synthesize(sim, bus, route: Route, cfg: dict, *, seed: int, noise: bool = Tr
             truth = _clean(message_values(name, t, s, bus, route, {**ctx, "gps": ctx["gps"]["true"]}))
         values = _add_noise(values, name, noise_cfg, rng)
         values = _inject_faults(values, name, enc[name], len(t), cfg, rng, out.faults)
+        if name == "EEC1" and cfg["high_resolution_torque"]:
+            values = split_high_resolution_torque(values)
         values = _omit_signals(values, name, omit)
         out.truth[name] = {"time_s": t, **truth}
         if name in omit:  # drawn as usual (the rest stays the same), never sent
@@ -540,6 +542,20 @@ def synthesize(sim, bus, route: Route, cfg: dict, *, seed: int, noise: bool = Tr
     _add_address_claims(frames, cfg)
     out.silent_frames = _add_other_nodes(frames, enc, cfg, rng, end_s)
     out.frames = frames.batch()
+    return out
+
+
+def split_high_resolution_torque(values: dict) -> dict:
+    """EEC1 with the actual torque split as J1939-71 sends it: SPN 513 the whole percent
+    (rounded down) and SPN 4154 "actual engine percent torque (fractional)" the rest in
+    0.125 % steps (0 … 0.875), so that a receiver reads SPN 513 + SPN 4154. A value that is
+    not available stays so in both."""
+    out = dict(values)
+    pct = np.asarray(out["actual_engine_torque_pct"], float)
+    eighths = np.round(pct * 8.0)                 # the torque in 0.125 % steps
+    whole = np.floor(eighths / 8.0)
+    out["actual_engine_torque_pct"] = whole
+    out["actual_torque_high_res_pct"] = (eighths - whole * 8.0) / 8.0
     return out
 
 

@@ -116,16 +116,24 @@ def test_derived_torques_follow_spn_definitions(sample):
     assert ok.mean() > 0.99
     np.testing.assert_allclose(table["engine_brake_torque_nm"].to_numpy()[ok],
                                ((act - fric) * ref / 100)[ok])
+    np.testing.assert_allclose(table["engine_friction_raw_torque_nm"].to_numpy()[ok],
+                               ((fric - para) * ref / 100)[ok])
+    # the bare engine: indicated − the smooth friction curve fitted to SPN 514 − SPN 2978
     np.testing.assert_allclose(table["engine_map_torque_nm"].to_numpy()[ok],
-                               ((act - fric + para) * ref / 100)[ok])
+                               (act * ref / 100 - table["engine_friction_torque_nm"].to_numpy())[ok])
+    curve = sample["doc"]["identified"]["friction"]
+    n = table["engine_speed_rpm"].to_numpy()[ok] / 1000.0
+    np.testing.assert_allclose(table["engine_friction_torque_nm"].to_numpy()[ok],
+                               np.polyval(curve["coefficients_nm"], n), rtol=1e-3)
     omega = table["engine_speed_rpm"].to_numpy() * 2 * np.pi / 60
     np.testing.assert_allclose(table["engine_power_kw"].to_numpy()[ok],
                                (table["engine_brake_torque_nm"].to_numpy() * omega / 1000)[ok])
 
 
 def test_map_torque_matches_truth_within_resolution(sample):
-    """engine_map_torque_nm = truth indicated − friction, within the resolution of SPNs 513,
-    514 and 2978 (1 % of the reference torque each, rounded separately)."""
+    """engine_map_torque_nm = truth indicated − friction. SPNs 513, 514 and 2978 come in 1 %
+    steps of the reference torque; with the friction as a smooth curve over speed the bias
+    left is a fraction of a step (sample by sample it was ~5 N m, up to 18 at idle)."""
     table, trace = sample["table"], sample["trace"]
     truth = _truth_at(table, trace, lambda t: t["engine_indicated_torque_nm"].to_numpy()
                       - t["engine_friction_torque_nm"].to_numpy())
@@ -133,8 +141,11 @@ def test_map_torque_matches_truth_within_resolution(sample):
     # transients: the trace is 10 Hz and the frames are sampled in between; judge the bulk
     d = d[np.isfinite(d)]
     res = 13.0  # 1 % of 1300 N m
-    assert abs(np.median(d)) < res
+    assert abs(np.median(d)) < 0.2 * res
     assert np.percentile(np.abs(d), 90) < 1.5 * res
+    friction = _truth_at(table, trace, "engine_friction_torque_nm")
+    df = table["engine_friction_torque_nm"].to_numpy() - friction
+    assert np.nanpercentile(np.abs(df), 95) < 0.4 * res
     speed = table["engine_speed_rpm"].to_numpy() - _truth_at(table, trace, "engine_speed_rpm")
     assert np.nanpercentile(np.abs(speed), 95) < 5.0
 

@@ -8,17 +8,20 @@ import json
 import shutil
 
 import numpy as np
+from scipy.stats import trim_mean
 import polars as pl
 import pytest
 
 from acquisition.cli import main
 from acquisition.settings import SHIPPED, Settings
-from identification.points import (REASONS, PointStats, _hist_median, accumulate, bin_table,
+from identification.points import (REASONS, PointStats, _hist_median, accumulate, bin_table, stage_settings,
                                    label_steady, merge_points, points, read_points)
 
 SAMPLE = SHIPPED.parent / "recordings" / "sample"
 START_S = Settings.load(SHIPPED).get("synth.start_ns") / 1e9
-CFG = Settings.load(SHIPPED).section("identification.points")
+CFG = stage_settings(Settings.load(SHIPPED))
+FRICTION_NONE = pl.DataFrame(schema={"friction_bin": pl.Int32, "n": pl.Int64,
+                                     "sum_speed_rpm": pl.Float64, "sum_friction_nm": pl.Float64})
 
 
 @pytest.fixture(scope="session")
@@ -43,7 +46,9 @@ def test_files_and_json(run):
     folder = run["out"] / "points"
     bins = pl.read_parquet(folder / "bins.parquet")
     assert bins.columns == ["speed_bin", "torque_bin", "n", "time_s", "sum_speed_rpm",
-                            "sum_torque_nm", "sum_fuel_g_per_h", "sum2_fuel_g_per_h"]
+                            "sum_indicated_torque_nm", "sum_fuel_g_per_h", "sum2_fuel_g_per_h"]
+    assert pl.read_parquet(folder / "friction.parquet").columns == [
+        "friction_bin", "n", "sum_speed_rpm", "sum_friction_nm"]
     assert pl.read_parquet(folder / "hist.parquet").columns == ["speed_bin", "torque_bin",
                                                                 "fuel_q", "count"]
     samples = pl.read_parquet(folder / "samples.parquet")
@@ -115,11 +120,17 @@ def test_merging_parts_equals_the_whole(run):
     assert merged.hist.equals(whole.hist)
     mb, wb = merged.bins, whole.bins
     assert mb.select("speed_bin", "torque_bin", "n").equals(wb.select("speed_bin", "torque_bin", "n"))
-    for col in ("time_s", "sum_speed_rpm", "sum_torque_nm", "sum_fuel_g_per_h", "sum2_fuel_g_per_h"):
+    for col in ("time_s", "sum_speed_rpm", "sum_indicated_torque_nm", "sum_fuel_g_per_h",
+                "sum2_fuel_g_per_h"):
         np.testing.assert_allclose(mb[col].to_numpy(), wb[col].to_numpy(), rtol=1e-12)
+    assert merged.friction.select("friction_bin", "n").equals(whole.friction.select("friction_bin", "n"))
+    np.testing.assert_allclose(merged.friction["sum_friction_nm"].to_numpy(),
+                               whole.friction["sum_friction_nm"].to_numpy(), rtol=1e-12)
     tm, tw = bin_table(merged), bin_table(whole)
-    assert tm.select("fuel_rate_g_per_h", "mad_g_per_h", "n").equals(
-        tw.select("fuel_rate_g_per_h", "mad_g_per_h", "n"))
+    assert tm.select("fuel_rate_g_per_h", "fuel_median_g_per_h", "mad_g_per_h", "n").equals(
+        tw.select("fuel_rate_g_per_h", "fuel_median_g_per_h", "mad_g_per_h", "n"))
+    # the bare-engine torque comes from the friction curve of the merged statistics
+    np.testing.assert_allclose(tm["torque_nm"].to_numpy(), tw["torque_nm"].to_numpy(), rtol=1e-9)
     assert merged.counts["steady"] == whole.counts["steady"]
     assert merged.counts["transient"] == whole.counts["transient"]
 
@@ -167,7 +178,7 @@ def test_histogram_median_and_mad_are_exact():
     rng = np.random.default_rng(5)
     rows = []
     for b in range(30):
-        n = int(rng.integers(1, 40))
+        n = 5 * int(rng.integers(1, 8))  # a multiple of 5: the 20 % trim cuts whole samples
         rows.append((b, rng.integers(0, 20, n)))
     hist = pl.DataFrame({"speed_bin": np.concatenate([[b] * len(v) for b, v in rows]),
                          "torque_bin": 0, "fuel_q": np.concatenate([v for _, v in rows])}
@@ -176,19 +187,25 @@ def test_histogram_median_and_mad_are_exact():
     np.testing.assert_allclose(med["median"].to_numpy(), [np.median(v) for _, v in rows])
     stats = PointStats(hist.group_by("speed_bin", "torque_bin").agg(
         pl.col("count").sum().alias("n"), pl.lit(0.0).alias("time_s"),
-        pl.lit(0.0).alias("sum_speed_rpm"), pl.lit(0.0).alias("sum_torque_nm"),
+        pl.lit(1000.0).alias("sum_speed_rpm"), pl.lit(0.0).alias("sum_indicated_torque_nm"),
         (pl.col("fuel_q") * pl.col("count")).sum().cast(pl.Float64).alias("sum_fuel_g_per_h"),
-        pl.lit(0.0).alias("sum2_fuel_g_per_h")), hist, settings={"fuel_quantum_g_per_h": 2.0})
+        pl.lit(0.0).alias("sum2_fuel_g_per_h")), hist, FRICTION_NONE,
+        settings={"fuel_quantum_g_per_h": 2.0, "fuel_trim_share": 0.2,
+                  "friction": {"degree": 2, "min_samples": 10}})
     table = bin_table(stats).sort("speed_bin")
     mads = [np.median(np.abs(v - np.median(v))) * 2.0 for _, v in rows]
     np.testing.assert_allclose(table["mad_g_per_h"].to_numpy(), mads)
-    np.testing.assert_allclose(table["fuel_rate_g_per_h"].to_numpy(),
+    np.testing.assert_allclose(table["fuel_median_g_per_h"].to_numpy(),
                                [np.median(v) * 2.0 for _, v in rows])
+    np.testing.assert_allclose(table["fuel_rate_g_per_h"].to_numpy(),
+                               [trim_mean(v, 0.2) * 2.0 for _, v in rows])
+    assert table["torque_nm"].is_nan().all()  # no friction statistics: no bare-engine torque
 
 
 def test_merge_refuses_different_bins(run):
     stats = read_points(run["out"] / "points")
-    other = PointStats(stats.bins, stats.hist, stats.counts, {**stats.settings, "speed_bin_rpm": 100.0})
+    other = PointStats(stats.bins, stats.hist, stats.friction, stats.counts,
+                       {**stats.settings, "speed_bin_rpm": 100.0})
     with pytest.raises(Exception, match="speed_bin_rpm"):
         merge_points([stats, other])
 

@@ -60,7 +60,7 @@ def test_run_writes_every_file(run40):
     assert not bad, bad
     # one progress line per stage, with its time
     lines = [ln for ln in res.stderr.splitlines() if ln.startswith("[")]
-    assert len(lines) == 10 and all(ln.rstrip().split()[-1] == "s" or " s " in ln for ln in lines)
+    assert len(lines) == 13 and all(ln.rstrip().split()[-1] == "s" or " s " in ln for ln in lines)
 
 
 def _recorded_fuel_g(out: Path) -> float:
