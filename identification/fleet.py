@@ -146,8 +146,7 @@ def _process(path: Path, out: Path, config: str, settings_key: str) -> dict:
     if not info["frames"]:
         raise InputError("no CAN frames" + (f" ({info['lost'].get(str(path))})"
                                             if info["truncated"] else ""), path=path)
-    notes = [f"truncated: {info['lost'].get(f, 'cut off')}; "
-             f"{info['bytes_unread'].get(f, 0)} bytes unread" for f in info["truncated_files"]]
+    notes = []  # decode's own notes say what a cut-off file lost
     date = utc_date(info["start_ns"])
     if part.exists():
         shutil.rmtree(part)
@@ -328,11 +327,23 @@ def settings_hash(settings, stages) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def group_stages(settings) -> list[str]:
+    """The reduce step's stages: [identification] stages after the map step's, less
+    ``[fleet] skip_stages``."""
+    stages = list(settings.get("identification.stages"))
+    skip = list(settings.get("fleet.skip_stages"))
+    unknown = sorted(set(skip) - set(stages))
+    if unknown:
+        raise BusmapError(f"{settings.path}: [fleet] skip_stages: {', '.join(unknown)} "
+                          f"not in [identification] stages")
+    return [s for s in stages if s not in FILE_STAGES and s not in skip]
+
+
 def group_signature(members: list[dict], config: str) -> str:
     from acquisition.settings import Settings
 
     settings = Settings.load(config)
-    stages = [s for s in settings.get("identification.stages") if s not in FILE_STAGES]
+    stages = group_stages(settings)
     h = hashlib.sha256()
     for fid in sorted(m["id"] for m in members):
         h.update(fid.encode())
@@ -356,7 +367,7 @@ def process_group(kind: str, name: str, members: list[dict], out: str, config: s
 
     settings = Settings.load(config)
     max_rows = int(settings.get("fleet.max_aligned_rows"))
-    stages = [s for s in settings.get("identification.stages") if s not in FILE_STAGES]
+    stages = group_stages(settings)
     if folder.exists():
         shutil.rmtree(folder)
     (folder / "logs").mkdir(parents=True)
@@ -505,6 +516,21 @@ def plan(files: list[Path], root: Path, manifest: dict, out: Path,
     return todo, reuse
 
 
+def _drop_removed(out: Path, old: dict, new: dict) -> list[str]:
+    """Files gone from DIR since the last run: their parts and dataset files are removed,
+    so that the dataset holds exactly the manifest's files."""
+    kept = {r.get("id") for r in new["files"].values()}
+    gone = [rel for rel, r in old["files"].items() if rel not in new["files"]]
+    for rel in gone:
+        fid = old["files"][rel].get("id")
+        if not fid or fid in kept:
+            continue
+        for f in (out / "dataset").glob(f"*/vehicle=*/date=*/{fid}.parquet"):
+            f.unlink()
+        shutil.rmtree(out / "parts" / fid, ignore_errors=True)
+    return gone
+
+
 def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bool = True,
               progress=print) -> dict:
     """Process every recording under ``root`` on the Dask ``client`` into ``out``."""
@@ -520,6 +546,7 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
         raise InputError(f"no recording matching {cfg['pattern']}", path=root)
     manifest = load_manifest(out)
     file_settings = settings_hash(settings, FILE_STAGES)
+    group_stages(settings)  # a bad skip_stages fails before any work
     todo, reused = plan(files, root, manifest, out, file_settings)
     for f in todo:  # attempts of this run only
         shutil.rmtree(out / "attempts" / path_key(f), ignore_errors=True)
@@ -553,6 +580,7 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
         for rel, r in results.items()}}
     for rel, r in manifest["files"].items():
         r["path"] = rel
+    removed = _drop_removed(out, load_manifest(out), manifest)
     tmp = out / (MANIFEST + ".tmp")
     tmp.write_text(json.dumps(manifest, indent=1) + "\n")
     os.replace(tmp, out / MANIFEST)
@@ -605,7 +633,7 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
                      if Path(r["path"]).is_absolute() else r["path"],
                      "attempts": r["attempts"], "worker": r.get("worker")}
                     for r in processed if r.get("attempts", 1) > 1],
-        "duplicates": duplicates,
+        "duplicates": duplicates, "removed": removed,
         "vehicles": {v: len(m) for v, m in sorted(vehicles.items())},
         "series": {s: sorted({m["vehicle"] for m in ms}) for s, ms in sorted(series.items())},
         "series_file": series_file,

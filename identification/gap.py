@@ -319,6 +319,51 @@ def ensure_run(recording: Path | None, out: Path, config: str | None, dem: Path 
                           f"{out / 'run_log.json'})")
 
 
+#: bus.toml vehicle keys -> their [identification.assumed] names.
+ROAD_LOAD_ASSUMED = {"f": "rolling_resistance_f", "k_s_per_m": "k_s_per_m",
+                     "w_s2_per_m2": "w_s2_per_m2", "cd": "cd", "frontal_area_m2": "frontal_area_m2",
+                     "mass_kg": "mass_kg"}
+
+
+def baseline_bus_file(bus_path: Path, dest: Path, assumed: dict, cfg: dict
+                      ) -> tuple[Path, dict]:
+    """The bus the gap starts from: ``bus.toml`` as identified, except the ``[vehicle]``
+    values whose provenance says they were fitted to this drive's fuel or dynamics (``[gap]
+    fitted_markers``: a road load fitted to the cumulative fuel, a mass from a force
+    balance): such a fit absorbs whatever the model lacks (a hidden fan becomes a higher
+    rolling resistance) — not something the recording states directly (VW states the mass),
+    so the assumed value goes in (pipeline.toml [identification.assumed]) and the road-load
+    and mass candidates can restore it. Returns (the file, {key: {"was", "now", "why"}})."""
+    import re
+    import tomllib
+
+    text = bus_path.read_text(encoding="utf-8")
+    data = tomllib.loads(text)
+    prov = data.get("provenance", {})
+    restored = {}
+    for key, name in ROAD_LOAD_ASSUMED.items():
+        why = str(prov.get(f"vehicle.{key}", ""))
+        if not any(m in why for m in cfg["fitted_markers"]) or name not in assumed:
+            continue
+        was = data.get("vehicle", {}).get(key)
+        now = float(assumed[name])
+        text, n = re.subn(rf"(?ms)(^\[vehicle\][^\[]*?^){key} = [^\n]*",
+                          lambda m: m.group(1) + f"{key} = {now!r}", text, count=1)
+        if n:
+            restored[key] = {"was": was, "now": now, "why": why}
+    if not restored:
+        return bus_path, {}
+    from identification.gap_effects import write_bus_with_effects
+
+    tmp = bus_path.with_name(".bus_baseline.tmp.toml")
+    tmp.write_text(text, encoding="utf-8")
+    try:
+        write_bus_with_effects(tmp, dest, [], bus_path.parent)
+    finally:
+        tmp.unlink()
+    return dest, restored
+
+
 def gap_settings(settings) -> dict:
     """``[gap]`` with its subtables."""
     cfg = dict(settings.section("gap"))
@@ -338,7 +383,9 @@ def run_gap(out: Path, settings, *, recording: Path | None = None, dem: Path | N
     timings["identification_s"] = round(time.perf_counter() - t0, 3)
     cfg = gap_settings(settings)
     t1 = time.perf_counter()
-    bus_path = out / "bus.toml"
+    (out / "gap").mkdir(parents=True, exist_ok=True)
+    bus_path, restored = baseline_bus_file(out / "bus.toml", out / "gap" / "bus_baseline.toml",
+                                           settings.section("identification.assumed"), cfg)
     bus = load_bus(bus_path)
     drive = build_drive(out, cfg, settings, dem)
     windows = Windows.of(drive.time_s, drive.measured_fuel_g_per_h, cfg["window_s"])
@@ -358,7 +405,8 @@ def run_gap(out: Path, settings, *, recording: Path | None = None, dem: Path | N
     tables_before = gap_tables.regime_table(drive, windows, state.residual, cfg)
     steps, rejected, rankings = [], [], []
     effects = list(bus.effects)
-    for k in range(1, cfg["max_steps"] + 1):
+    while len(steps) < cfg["max_steps"]:
+        k = len(steps) + 1
         ts = time.perf_counter()
         ranking = gap_effects.rank_candidates(drive, windows, state, cfg)
         fit_s = time.perf_counter() - ts
@@ -366,7 +414,7 @@ def run_gap(out: Path, settings, *, recording: Path | None = None, dem: Path | N
         winner = next((c for c in ranking if c["accepted"]), None)
         if winner is None:
             rejected += [c for c in ranking]
-            progress(f"step {k}: no candidate improves the held-out fit significantly "
+            progress(f"step {len(steps) + 1}: no candidate improves the held-out fit significantly "
                      f"({fit_s:.1f} s)")
             break
         effect = gap_effects.to_effect(winner, k)
@@ -382,11 +430,15 @@ def run_gap(out: Path, settings, *, recording: Path | None = None, dem: Path | N
                       "before": state.metrics, "after": new_state.metrics,
                       "timings_s": {"candidate_fits": round(fit_s, 3),
                                     "simulation": round(new_state.elapsed_s, 3)}})
-        progress(f"step {k}: {winner['effect']:22} RMSE {new_state.metrics['fuel_rate_rmse_g_per_h']:7.0f}"
+        progress(f"step {len(steps)}: {winner['effect']:22} RMSE {new_state.metrics['fuel_rate_rmse_g_per_h']:7.0f}"
                  f" g/h  cumulative {new_state.metrics['cumulative_fuel_error_pct']:+6.2f} %  "
                  f"(fits {fit_s:.1f} s, simulation {new_state.elapsed_s:.1f} s)")
         state = new_state
         rejected += [c for c in ranking if c is not winner and not c["accepted"]]
+        partner = winner["evidence"].get("partner")
+        if partner is not None:  # found jointly: its partner is the next step
+            state, effects = _add_partner(partner, winner, state, effects, bus, bus_path, drive,
+                                          windows, measured_w, cfg, steps, out, progress)
     final_tables = gap_tables.regime_table(drive, windows, state.residual, cfg)
     verdict = gap_tables.verdict(steps, final_tables, state, cfg)
     if steps:
@@ -397,6 +449,7 @@ def run_gap(out: Path, settings, *, recording: Path | None = None, dem: Path | N
         "stage": "gap", "version": 1,
         "inputs": ["aligned.parquet", "bus.toml"] + (["dem"] if dem else []),
         "settings": cfg, "grade_source": drive.grade_source, "notes": drive.notes,
+        "baseline_bus": {"file": str(bus_path.relative_to(out)), "not_used": restored},
         "baseline": _headline(baseline.metrics), "steps": steps,
         "final": _headline(state.metrics), "rejected": _rejected(rejected),
         "verdict": verdict, "regimes_before": tables_before, "regimes_after": final_tables,
@@ -408,6 +461,33 @@ def run_gap(out: Path, settings, *, recording: Path | None = None, dem: Path | N
                                    encoding="utf-8")
     gap_report.write_html(out, report, drive, windows, measured_w, baseline, state)
     return report
+
+
+def _add_partner(partner, winner, state, effects, bus, bus_path, drive, windows, measured_w,
+                 cfg, steps, out, progress):
+    """The second effect of a pair found jointly, added as its own step."""
+    from identification import gap_effects
+
+    k = len(steps) + 1
+    entry = {**partner, "evidence": {**winner["evidence"], "partner": {
+        "effect": winner["effect"], "parameters": winner["parameters"]},
+        "ci95_half_width": {}}}
+    effects = effects + [gap_effects.to_effect(entry, k)]
+    step_path = out / "gap" / f"bus_step{k}.toml"
+    gap_effects.write_bus_with_effects(bus_path, step_path,
+                                       [e for e in effects if e not in bus.effects], out)
+    new_state = evaluate(bus.replace(effects=tuple(effects)), drive, windows, measured_w, cfg)
+    steps.append({"step": k, "effect": partner["effect"], "form": partner["form"],
+                  "parameters": partner["parameters"], "evidence": entry["evidence"],
+                  "bus_file": str(step_path.relative_to(out)), "before": state.metrics,
+                  "after": new_state.metrics,
+                  "timings_s": {"candidate_fits": 0.0,
+                                "simulation": round(new_state.elapsed_s, 3)}})
+    progress(f"step {k}: {partner['effect']:22} RMSE "
+             f"{new_state.metrics['fuel_rate_rmse_g_per_h']:7.0f} g/h  cumulative "
+             f"{new_state.metrics['cumulative_fuel_error_pct']:+6.2f} %  (found jointly with "
+             f"{winner['effect']}, simulation {new_state.elapsed_s:.1f} s)")
+    return new_state, effects
 
 
 def _headline(m: dict) -> dict:

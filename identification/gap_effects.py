@@ -28,6 +28,12 @@ NOT_IN_CATALOGUE_YET = ("ambient correction of engine torque (no part-load fuel 
                         "backward run)", "converter slip")
 
 
+#: Candidates that correct a coefficient the identification states (road load, inertia,
+#: mass offset) rather than add an effect the recording does not state.
+CORRECTIONS = frozenset({"road_load", "rolling_resistance", "aero_drag", "rotating_inertia",
+                         "vehicle_mass"})
+
+
 @dataclass
 class Variant:
     """One choice of a candidate's non-linear parameters: the form's parameters with the
@@ -177,7 +183,7 @@ def fit_candidate(cand: Candidate, r: np.ndarray, k: int) -> dict:
         params = {**best.parameters, **{name: float(x) for name, x in zip(best.linear, best_theta)}}
         ci = {name: float(h) for name, h in zip(best.linear, half)}
     return {"variant": best, "theta": best_theta, "parameters": params,
-            "ci95_half_width": ci,
+            "ci95_half_width": ci, "ci95_vector": half,
             "sse_before": sse0, "sse_after": best_sse,
             "in_sample_improvement_pct": 100.0 * (1 - best_sse / sse0) if sse0 > 0 else 0.0,
             "cv_improvement_pct": improvement, "cv_t": t_stat, "cv_fold_gain": gain.tolist(),
@@ -201,13 +207,16 @@ def rank_candidates(drive, windows, state, cfg) -> list[dict]:
         if fit["cv_improvement_pct"] < cfg["min_cv_improvement_pct"]:
             reasons.append(f"held-out improvement {fit['cv_improvement_pct']:.1f} % < "
                            f"{cfg['min_cv_improvement_pct']:g} %")
-        if fit["cv_t"] < cfg["min_cv_t"]:
+        if fit["cv_t"] < _t_needed(fit["cv_improvement_pct"], cfg):
             reasons.append(f"not significant over the folds (t = {fit['cv_t']:.1f} < "
-                           f"{cfg['min_cv_t']:g})")
+                           f"{_t_needed(fit['cv_improvement_pct'], cfg):g})")
         if fit["delta_bic"] > cfg["max_delta_bic"]:
             reasons.append(f"ΔBIC {fit['delta_bic']:.0f} > {cfg['max_delta_bic']:g}")
         if not ok:
             reasons.append(f"implausible: {why_not}")
+        if not _determined(fit):
+            reasons.append("not determined: every amplitude's 95 % interval (jackknife over "
+                           "the folds) includes 0")
         out.append({
             "effect": cand.effect, "form": cand.form, "describe": cand.describe,
             "parameters": _round(fit["parameters"]), "accepted": not reasons,
@@ -234,7 +243,27 @@ def rank_candidates(drive, windows, state, cfg) -> list[dict]:
         pair = best_pair(out, r, k, cfg)
         if pair is not None:
             out.insert(0, pair)
+    _reject_proxies(out, cfg)
     return out
+
+
+def _reject_proxies(ranked: list[dict], cfg: dict) -> None:
+    """An accepted candidate is a proxy (rejected) when a candidate rejected as implausible
+    or not significant explains clearly more of the held-out residual (``proxy_ratio``
+    times its improvement): then the residual's structure is something else (a 7 kW
+    constant load is not an air compressor loaded most of the time plus an idle offset)."""
+    rejected = [c for c in ranked if not c["accepted"] and c["cv_improvement_pct"] is not None]
+    for c in ranked:
+        if not c["accepted"]:
+            continue
+        better = [x for x in rejected if x["cv_improvement_pct"]
+                  >= cfg["proxy_ratio"] * max(c["cv_improvement_pct"], 0.0)]
+        if better:
+            b = max(better, key=lambda x: x["cv_improvement_pct"])
+            c["accepted"] = False
+            c["why"] = (f"a proxy: {b['effect']} (rejected: {b['why']}) explains more of the "
+                        f"held-out residual ({b['cv_improvement_pct']:.1f} % vs "
+                        f"{c['cv_improvement_pct']:.1f} %)")
 
 
 def _variant_sse(v: Variant, r: np.ndarray) -> float:
@@ -278,7 +307,8 @@ def _judge_pair(fit: dict, ca: Candidate, cb: Candidate, r: np.ndarray, cfg: dic
     """(a, b, lead, its parameters, partner, its parameters) when the joint fit passes every
     test and both members are plausible, else None."""
     if (fit["cv_improvement_pct"] < cfg["min_cv_improvement_pct"]
-            or fit["cv_t"] < cfg["min_cv_t"] or fit["delta_bic"] > cfg["max_delta_bic"]):
+            or fit["cv_t"] < _t_needed(fit["cv_improvement_pct"], cfg)
+            or fit["delta_bic"] > cfg["max_delta_bic"]):
         return None
     v = fit["variant"]
     a, b = v.parameters["a"], v.parameters["b"]
@@ -287,10 +317,19 @@ def _judge_pair(fit: dict, ca: Candidate, cb: Candidate, r: np.ndarray, cfg: dic
     pb = {**b.parameters, **dict(zip(b.linear, map(float, tb)))}
     if not (ca.plausible(pa)[0] and cb.plausible(pb)[0]):
         return None
+    half = fit["ci95_vector"]
+    for lo, hi in ((0, len(a.linear)), (len(a.linear), len(half))):
+        th, h = fit["theta"][lo:hi], half[lo:hi]
+        if np.all(np.isfinite(h)) and not np.any(np.abs(th) > h):
+            return None  # a member whose amplitudes are all within their intervals of 0
     sse_joint = fit["sse_after"]
     share_a = float(((r - b.X @ tb) ** 2).sum()) - sse_joint   # what a adds beyond b
     share_b = float(((r - a.X @ ta) ** 2).sum()) - sse_joint
-    if share_a >= share_b:
+    # An effect the recording does not state leads a correction of an identified road-load
+    # coefficient (the identification may have bent it to absorb that effect); else the one
+    # that adds more beyond the other.
+    a_first = (ca.effect not in CORRECTIONS, share_a) >= (cb.effect not in CORRECTIONS, share_b)
+    if a_first:
         return a, b, ca, pa, cb, pb
     return a, b, cb, pb, ca, pa
 
@@ -342,9 +381,28 @@ def best_pair(ranked: list[dict], r: np.ndarray, k: int, cfg: dict) -> dict | No
             "ci95_half_width": _round({n: ci[n] for n in ci if n in params}),
             "variants_searched": m * m,
             "plausibility": "within the bounds",
-            "partner": {"effect": partner.effect, "parameters": _round(partner_params)},
+            "partner": {"effect": partner.effect, "form": partner.form,
+                        "describe": partner.describe, "parameters": _round(partner_params)},
             "linearised_fuel_g": round(float(fit["fit"].sum() * cfg["window_s"] / 3600), 1)},
     }
+
+
+def _t_needed(improvement_pct: float, cfg: dict) -> float:
+    """The Diebold–Mariano t a held-out improvement needs: ``min_cv_t``, or ``strong_min_cv_t``
+    for an improvement of ``strong_cv_improvement_pct`` or more (an effect that lives in
+    short bursts, e.g. a mass in the accelerations, has heavy-tailed loss differences)."""
+    if improvement_pct >= cfg["strong_cv_improvement_pct"]:
+        return float(cfg["strong_min_cv_t"])
+    return float(cfg["min_cv_t"])
+
+
+def _determined(fit: dict) -> bool:
+    """At least one fitted amplitude differs from 0 by more than its 95 % half-width (scalar
+    amplitudes with a finite interval; a profile or per-segment vector is not judged here)."""
+    values = [(fit["parameters"].get(name), h) for name, h in fit["ci95_half_width"].items()]
+    judged = [(v, h) for v, h in values if isinstance(v, float) and isinstance(h, float)
+              and math.isfinite(h)]
+    return not judged or any(abs(v) > h for v, h in judged)
 
 
 def _round(d: dict) -> dict:
@@ -451,10 +509,18 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
                                         ("loaded_power_w", "unloaded_power_w"),
                                         [0.0, 0.0], [inf, inf], channels=pre))
         if air_vars:
+            def loaded_share(p):
+                params = {k: p[k] for k in ("use_bar_per_application", "leak_bar_per_s",
+                                            "refill_bar_per_rev", "band_bar")}
+                moving_or_idle = ch["engine_speed_rpm"] > 100.0
+                loaded = _air_prepare(dict(ch), **params)[AIR_LOADED_CHANNEL]
+                return float(loaded[moving_or_idle].mean()) if moving_or_idle.any() else 0.0
             out.append(Candidate("air_compressor", "air_compressor_governor", air_vars, 3,
                                  _bounds_check([("loaded power (W)",
                                                  lambda p: p["loaded_power_w"], 0.0,
-                                                 cat["air_max_loaded_power_w"])]),
+                                                 cat["air_max_loaded_power_w"]),
+                                                ("share of the time loaded", loaded_share, 0.0,
+                                                 cat["air_max_loaded_share"])]),
                                  "loaded after brake use by a governor with hysteresis, ∝ n"))
         else:
             out.append(skipped("air_compressor", "the brake use never empties the reservoir "
@@ -476,23 +542,27 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
         chans = {**ch, grade_ch: lin.drive.cycle.grade}
         mbase = {"efficiency": eta, "grade_channel": grade_ch, "rolling_f": bus.road.f,
                  "rotating_mass_factor": bus.road.rotating_mass_factor, "segment_start_s": [0.0]}
-        lo, hi = cat["mass_offset_kg"]
+        lo, hi = cat["vehicle_mass_total_kg"]
         out.append(Candidate("vehicle_mass", "road_force",
                              [_mass_variant(lin, mbase, chans, [0.0])],
-                             0, _bounds_check([("mass offset (kg)",
-                                                lambda p: p["segment_mass_kg"][0], lo, hi)]),
+                             0, _bounds_check([("mass of the bus with it (kg)",
+                                                lambda p: mass + p["segment_mass_kg"][0], lo, hi)]),
                              "Δm (g (f cos θ + sin θ) + (1+e) a) v / η, one Δm for the drive"))
         starts = stop_to_stop_segments(lin.drive, cat["min_segment_s"])
         if len(starts) >= 3:
-            lo, hi = cat["segment_mass_kg"]
+            lo, hi = cat["vehicle_mass_total_kg"]
             folds = interleaved_folds(lin.windows, lin.drive, int(cfg["cv_blocks"]),
                                       cfg["window_s"])
             out.append(Candidate("passenger_mass", "road_force",
                                  [_mass_variant(lin, mbase, chans, starts)], 0,
-                                 _bounds_check([("segment mass min (kg)",
-                                                 lambda p: min(p["segment_mass_kg"]), lo, hi),
-                                                ("segment mass max (kg)",
-                                                 lambda p: max(p["segment_mass_kg"]), lo, hi)]),
+                                 _bounds_check([("lightest segment's mass (kg)",
+                                                 lambda p: mass + min(p["segment_mass_kg"]), lo, hi),
+                                                ("heaviest segment's mass (kg)",
+                                                 lambda p: mass + max(p["segment_mass_kg"]), lo, hi),
+                                                ("load change between segments (kg)",
+                                                 lambda p: max(p["segment_mass_kg"])
+                                                 - min(p["segment_mass_kg"]),
+                                                 0.0, cat["segment_mass_spread_kg"])]),
                                  f"Δm per stop-to-stop segment ({len(starts)} segments)",
                                  folds=folds,
                                  extra={"cv": f"{cfg['cv_blocks']} folds of 10 s chunks "
@@ -545,21 +615,24 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
                              f"road-load term {key}"))
     # the road-load equation's three coefficients together (what a cumulative-fuel road-load
     # fit may have bent to absorb a load it could not see): plausible as the bus's totals
-    f_lo, f_hi = cat["rolling_f"]
-    a_lo, a_hi = cat["drag_cda_m2"]
-    cda_now = road.cd * road.frontal_area_m2 + 2.0 * mass * road.w_s2_per_m2 * G_M_PER_S2 / rho
+    speeds = np.linspace(*cat["road_load_check_speeds_m_per_s"], 8)
+    mg = mass * G_M_PER_S2
+    base_n = (mg * (road.f + road.k_s_per_m * speeds + road.w_s2_per_m2 * speeds ** 2)
+              + 0.5 * rho * road.cd * road.frontal_area_m2 * speeds ** 2)
+
+    def f_equivalent(p):
+        """The bus's road load with the correction, as F(v)/(m g), worst over the speeds."""
+        f_eq = (base_n + p["constant_n"] + p["linear_n_s_per_m"] * speeds
+                + p["quadratic_n_s2_per_m2"] * speeds ** 2) / mg
+        lo, hi = cat["road_load_f_equivalent"]
+        return float(f_eq[np.argmax(np.maximum(lo - f_eq, f_eq - hi))])
     out.append(Candidate(
         "road_load", "road_force",
         [lin.variant("road_force", {"efficiency": eta},
                      ("constant_n", "linear_n_s_per_m", "quadratic_n_s2_per_m2"),
                      [-inf] * 3, [inf] * 3)], 0,
-        _bounds_check([("f of the bus with it",
-                        lambda p: road.f + p["constant_n"] / (mass * G_M_PER_S2), f_lo, f_hi),
-                       ("Cd A (m²) of the bus with it",
-                        lambda p: cda_now + 2.0 * p["quadratic_n_s2_per_m2"] / rho, a_lo, a_hi),
-                       ("speed term k (s/m) of the bus with it",
-                        lambda p: road.k_s_per_m + p["linear_n_s_per_m"] / (mass * G_M_PER_S2),
-                        cat["k_s_per_m"][0], cat["k_s_per_m"][1])]),
+        _bounds_check([("road load F(v)/(m g) of the bus with it", f_equivalent,
+                        *cat["road_load_f_equivalent"])]),
         "ΔF = c0 + c1 v + c2 v² (the road-load equation's coefficients)"))
     return out
 

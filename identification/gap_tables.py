@@ -128,7 +128,11 @@ def verdict(steps: list, table: list[dict], state, cfg) -> dict:
     noise = white_noise_level(r)
     rms = float(np.sqrt(np.mean(r ** 2)))
     ratio = rms / noise if noise > 0 else float("inf")
-    where = [row for row in table if row["significant"]][:5]
+    # Where: significant rows that single a part of the drive out (not nearly all of it).
+    where = [row for row in table if row["significant"]
+             and row["time_share_pct"] <= cfg["where_max_time_share_pct"]][:5]
+    if not where:
+        where = [row for row in table if row["significant"]][:1]
     white = ratio <= cfg["noise_ratio_max"]
     if white and not where:
         kind = "explained" if steps else "within_noise"

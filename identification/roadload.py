@@ -19,8 +19,12 @@ Three estimates, each from other signals:
   difference between the simulated and the recorded mass of fuel consumed along the route.
   The simulation is busmap's bus model (:func:`simulation.vehicle.simulate`, backward:
   the recorded speed imposed) with the identified bus (``OUT/bus.toml``: the maps, ratios,
-  shift schedule, the auxiliaries the engine reports as a ``cycle_channel``), the grade of
-  ``road.parquet`` (else VDS pitch, else level) and the mass above. The cumulative
+  shift schedule, the auxiliaries the engine reports as a ``cycle_channel``), the grade
+  (``grade_sources``: road.parquet from a DEM, else VDS pitch, else road.parquet from the
+  GPS altitude, else level — GPS altitude errors are correlated over ~30 s, survive the
+  road stage's spline as spurious hills, and their climbs cost fuel their descents do not
+  give back: on a 40-min synthetic drive that grade made the model burn 12 % more than the
+  bus with the true road load, VDS pitch 1 %) and the mass above. The cumulative
   difference simulated − recorded is nearly a random walk (model errors add up), so by
   default (``objective = "increments"``) the squares of its increments over
   ``fuel_window_s`` are minimised — generalised least squares of the paper's criterion,
@@ -59,6 +63,7 @@ w = 1.515e-5 s²/m² for their Belgrade bus).
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import re
 import time
@@ -79,20 +84,48 @@ SCALE_SPEED_M_PER_S = 10.0
 
 
 # ---------------------------------------------------------------------------- inputs
-def grade_along(time_s: np.ndarray, road: pl.DataFrame | None, pitch_deg: np.ndarray
-                ) -> tuple[np.ndarray, str]:
-    """Road grade (rise/run) at ``time_s``: road.parquet's ``grade`` (busmap road, DEM or
-    GPS altitude smoothed) interpolated on its ``time_s``, else tan(VDS pitch SPN 583), else 0."""
-    if road is not None:
-        rt, rg = col(road, "time_s"), col(road, "grade")
-        ok = np.isfinite(rt) & np.isfinite(rg)
-        if ok.sum() >= 2:
-            return np.interp(time_s, rt[ok], rg[ok]), "road.parquet grade (busmap road)"
-    ok = np.isfinite(pitch_deg)
-    if ok.sum() >= 2:
-        return (np.tan(np.radians(np.interp(time_s, time_s[ok], pitch_deg[ok]))),
-                "VDS pitch SPN 583 (no road.parquet)")
-    return np.zeros(len(time_s)), "none: a level road assumed (no road.parquet, no VDS pitch)"
+#: What each grade source of ``grade_sources`` is.
+GRADE_SOURCES = {"road_dem": "road.parquet grade from the DEM (busmap road --dem)",
+                 "road_gps": "road.parquet grade from the GPS altitude (busmap road, no DEM)",
+                 "pitch": "VDS pitch SPN 583 (tan)", "level": "none: a level road assumed"}
+
+
+def road_elevation_source(road: Path | None) -> str | None:
+    """``road_dem`` or ``road_gps`` from the road.json of the road stage beside
+    road.parquet (OUT/road/road.json), None without road.parquet."""
+    if road is None:
+        return None
+    meta = Path(road).parent / "road" / "road.json"
+    try:
+        source = json.loads(meta.read_text(encoding="utf-8"))["identified"]["elevation_source"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return "road_gps"  # unknown: taken as the noisier kind
+    return "road_dem" if source == "dem" else "road_gps"
+
+
+def grade_along(time_s: np.ndarray, road: pl.DataFrame | None, road_kind: str | None,
+                pitch_deg: np.ndarray, order: list[str]) -> tuple[np.ndarray, str]:
+    """Road grade (rise/run) at ``time_s`` from the first source of ``order`` the drive has
+    (:data:`GRADE_SOURCES`): road.parquet's ``grade`` on its ``time_s`` (``road_kind``
+    says whether its elevation came from a DEM or the GPS altitude), tan(VDS pitch), level."""
+    bad = sorted(set(order) - set(GRADE_SOURCES))
+    if bad:
+        raise InputError(f"[identification.roadload] grade_sources: unknown {', '.join(bad)}; "
+                         f"known: {', '.join(GRADE_SOURCES)}")
+    for name in order:
+        if name == road_kind and road is not None:
+            rt, rg = col(road, "time_s"), col(road, "grade")
+            ok = np.isfinite(rt) & np.isfinite(rg)
+            if ok.sum() >= 2:
+                return np.interp(time_s, rt[ok], rg[ok]), GRADE_SOURCES[name]
+        if name == "pitch":
+            ok = np.isfinite(pitch_deg)
+            if ok.sum() >= 2:
+                pitch = np.interp(time_s, time_s[ok], pitch_deg[ok])
+                return np.tan(np.radians(pitch)), GRADE_SOURCES[name]
+        if name == "level":
+            break
+    return np.zeros(len(time_s)), GRADE_SOURCES["level"]
 
 
 def cumulative_fuel_g(time_s: np.ndarray, fuel_rate_g_per_h: np.ndarray) -> tuple[np.ndarray, int]:
@@ -335,8 +368,9 @@ class CumulativeFuelFit:
 
     def fit(self, bus, cycle, recorded_time_s: np.ndarray, recorded_cum_g: np.ndarray,
             x0) -> "CumulativeFuelFit":
-        from scipy import stats
-
+        """Fit on ``cycle`` (the recorded trace) to the recorded cumulative fuel
+        ``recorded_cum_g`` at ``recorded_time_s`` (s from the trace's start), from ``x0``
+        = (f, k, w) (the assumption; also where the held directions stay)."""
         self.bus_ = bus
         t_end = min(float(cycle.time_s[-1]), float(recorded_time_s[-1]))
         self.times_ = np.arange(0.0, t_end, self.sample_s)
@@ -380,33 +414,37 @@ class CumulativeFuelFit:
         self.jac_, self.nfev_ = jac, nfev
         active = (np.isclose(theta, lo, rtol=0, atol=1e-12)
                   | np.isclose(theta, hi, rtol=0, atol=1e-12))
+        self.active_bounds_ = [k for k, a in zip(self.names, active) if a]
         self.f_, self.k_s_per_m_, self.w_s2_per_m2_ = (float(v) for v in theta / scale)
         self.simulated_ = cumulative[theta.tobytes()] + self.recorded_
+        diff = self.simulated_ - self.recorded_
+        self.fuel_rms_g_ = float(np.sqrt(np.mean(diff ** 2)))
+        self.fuel_final_diff_g_ = float(diff[-1])
+        self._uncertainty(resid, scale)
+        return self
+
+    def _uncertainty(self, resid: np.ndarray, scale: np.ndarray) -> None:
+        """Covariance s² (JᵀJ)⁺ with the AR(1) factor (1 + ρ₁)/(1 − ρ₁), t intervals,
+        correlation and condition number."""
+        from scipy import stats
+
         n, p = len(resid), 3
         rho = float(np.corrcoef(resid[:-1], resid[1:])[0, 1]) if n > 3 else 0.0
         rho = min(max(rho, 0.0), 0.999)
         self.autocorrelation_ = rho
         s2 = float(resid @ resid) / max(n - p, 1) * (1 + rho) / (1 - rho)
         jac = self.jac_ * scale  # d residual / d (f, k, w) in their own units
-        jtj = jac.T @ jac
-        cov = s2 * np.linalg.pinv(jtj)
+        cov = s2 * np.linalg.pinv(jac.T @ jac)
         self.covariance_ = cov
         sd = np.sqrt(np.clip(np.diag(cov), 0, None))
-        tq = float(stats.t.ppf(0.5 + self.confidence / 2, max(n - p, 1)))
+        self.t_quantile_ = tq = float(stats.t.ppf(0.5 + self.confidence / 2, max(n - p, 1)))
         values = (self.f_, self.k_s_per_m_, self.w_s2_per_m2_)
-        self.std_error_ = dict(zip(self.names, (float(s) for s in sd)))
-        self.ci_ = {k: [v - tq * s, v + tq * s] for k, v, s in zip(self.names, values, sd)}
+        self.std_error_ = dict(zip(self.names, (float(v) for v in sd)))
+        self.ci_ = {k: [v - tq * e, v + tq * e] for k, v, e in zip(self.names, values, sd)}
         with np.errstate(invalid="ignore", divide="ignore"):
-            corr = cov / np.outer(sd, sd)
-        self.correlation_ = np.nan_to_num(corr)
+            self.correlation_ = np.nan_to_num(cov / np.outer(sd, sd))
         sv = self.singular_values_
         self.condition_number_ = float((sv[0] / max(sv[-1], 1e-300)) ** 2)
-        self.active_bounds_ = [k for k, a in zip(self.names, active) if a]
-        diff = self.simulated_ - self.recorded_
-        self.fuel_rms_g_ = float(np.sqrt(np.mean(diff ** 2)))
-        self.fuel_final_diff_g_ = float(diff[-1])
-        self.t_quantile_ = tq
-        return self
 
     def predict(self, speed_m_per_s) -> np.ndarray:
         """R(v) on a level road with the fitted f, k, w and the bus's Cd·A, N."""
@@ -574,6 +612,23 @@ def _rel(path: Path, out: Path) -> str:
     return path.relative_to(out).as_posix()
 
 
+def longest_drive(df: pl.DataFrame, max_gap_s: float, max_duration_s: float
+                  ) -> tuple[pl.DataFrame, dict]:
+    """The longest stretch of rows without a time gap above ``max_gap_s``, cut to its first
+    ``max_duration_s`` (a merged fleet group holds days of drives: the bus model is driven
+    on one continuous trace). Returns it and what was used of how much."""
+    t = col(df, "time_s")
+    breaks = np.flatnonzero(np.diff(t) > max_gap_s) + 1
+    starts = np.concatenate([[0], breaks])
+    ends = np.concatenate([breaks, [len(t)]])
+    k = int(np.argmax(ends - starts))
+    lo, hi = int(starts[k]), int(ends[k])
+    hi = lo + int(np.searchsorted(t[lo:hi], t[lo] + max_duration_s, side="right"))
+    return df.slice(lo, hi - lo), {"drives": len(starts), "rows_used": hi - lo,
+                                   "rows": df.height, "start_s": float(t[lo]),
+                                   "end_s": float(t[hi - 1])}
+
+
 def _mass(df: pl.DataFrame, bus, grade: np.ndarray, cfg: dict, ident: dict, nid: list
           ) -> tuple[float, dict | None, dict | None, bool]:
     """(mass kg, its document, the force balance, estimated?): VW per segment, else the
@@ -645,6 +700,9 @@ def _fuel_fit(df: pl.DataFrame, bus, grade: np.ndarray, cfg: dict, assumed: dict
         "quadratic_n_s2_per_m2": bus.road.mass_kg * G_M_PER_S2 * fit.w_s2_per_m2_ + 0.5 * rho * cda,
         "objective": cfg["objective"], "rank": fit.rank_,
         "singular_values": fit.singular_values_.tolist(), "held_directions": fit.held_,
+        "caveat": "fuel the model does not explain (auxiliaries the engine controller does "
+                  "not report in SPN 2978/514, driveline efficiencies other than assumed) is "
+                  "put into the road load",
         "method": "seed 002 §2.3: least squares of simulated − recorded cumulative fuel "
                   f"({cfg['objective']}; busmap bus model, backward, OUT/bus.toml)"},
         "road_load_force_n": [
@@ -655,22 +713,53 @@ def _fuel_fit(df: pl.DataFrame, bus, grade: np.ndarray, cfg: dict, assumed: dict
     return fit, part
 
 
-def _write_bus(bus_toml: Path, fit: CumulativeFuelFit, mass_kg: float, estimated: bool,
-               confidence: float) -> list[str]:
-    """Set the identified values in bus.toml with their provenance; the keys set."""
-    cite = f"identified: roadload.json fuel_fit (cumulative fuel, seed 002 §2.3; {confidence:.0%} CI"
-    values = {"f": fit.f_, "k_s_per_m": fit.k_s_per_m_, "w_s2_per_m2": fit.w_s2_per_m2_}
-    prov = {k: f"{cite} {fit.ci_[k][0]:.4g} … {fit.ci_[k][1]:.4g})" for k in values}
-    prov["cd"] = ("assumed: pipeline.toml [identification.assumed] cd (w and Cd·A cannot be "
-                  "told apart: the v² term the data tell is in w_s2_per_m2)")
-    prov["frontal_area_m2"] = ("assumed: pipeline.toml [identification.assumed] frontal_area_m2 "
-                               "(held with cd; see w_s2_per_m2)")
+def rejection(fit: CumulativeFuelFit, max_final_diff_pct: float) -> str | None:
+    """Why the fit is not physical enough to put into bus.toml, or None: f on its lower
+    bound (the model burns more than the bus even with no rolling resistance: a grade too
+    noisy — GPS altitude —, unreported loads the other way, a wrong map), or a cumulative
+    fuel still off by more than ``max_final_diff_pct`` at the end."""
+    if "f" in fit.active_bounds_ and fit.f_ <= fit.lower[0] + 1e-12:
+        return (f"f went to its lower bound {fit.lower[0]:g}: the bus model burns more than "
+                f"the recording even without rolling resistance (end difference "
+                f"{fit.fuel_final_diff_g_:+.0f} g); check the grade (road.json elevation "
+                f"source) and the fuel map")
+    share = 100 * abs(fit.fuel_final_diff_g_) / max(float(fit.recorded_[-1]), 1e-9)
+    if share > max_final_diff_pct:
+        return (f"the fitted model still misses the recorded fuel by {share:.1f} % at the end "
+                f"(more than {max_final_diff_pct:g} %)")
+    return None
+
+
+def _write_bus(bus_toml: Path, fit: CumulativeFuelFit | None, mass_kg: float,
+               estimated: bool, confidence: float) -> list[str]:
+    """Set the identified values (the fit's when given, the mass when estimated) in
+    bus.toml with their provenance; the keys set."""
+    values: dict[str, float] = {}
+    prov: dict[str, str] = {}
+    if fit is not None:
+        cite = (f"identified: roadload.json fuel_fit (cumulative fuel, seed 002 §2.3; "
+                f"{confidence:.0%} CI")
+        values = {"f": fit.f_, "k_s_per_m": fit.k_s_per_m_, "w_s2_per_m2": fit.w_s2_per_m2_}
+        prov = {k: f"{cite} {fit.ci_[k][0]:.4g} … {fit.ci_[k][1]:.4g})" for k in values}
+        prov["cd"] = ("assumed: pipeline.toml [identification.assumed] cd (w and Cd·A cannot "
+                      "be told apart: the v² term the data tell is in w_s2_per_m2)")
+        prov["frontal_area_m2"] = ("assumed: pipeline.toml [identification.assumed] "
+                                   "frontal_area_m2 (held with cd; see w_s2_per_m2)")
     if estimated:
         values["mass_kg"] = mass_kg
         prov["mass_kg"] = ("identified: roadload.json mass_kg (force balance in accelerations, "
                            "(SPN 513 − 514) × SPN 544, ETC1 ratio, CCVS)")
-    update_bus_toml(bus_toml, values, prov)
+    if values:
+        update_bus_toml(bus_toml, values, prov)
     return sorted(values)
+
+
+def _write_assumed(bus_toml: Path, assumed: dict, why: str) -> None:
+    """Put the assumed f, k, w back (a rerun must not leave an earlier fit standing)."""
+    keys = {"f": "rolling_resistance_f", "k_s_per_m": "k_s_per_m", "w_s2_per_m2": "w_s2_per_m2"}
+    update_bus_toml(bus_toml, {k: float(assumed[a]) for k, a in keys.items()},
+                    {k: f"assumed: pipeline.toml [identification.assumed] {a} (the road-load "
+                        f"fit was not taken: {why})" for k, a in keys.items()})
 
 
 def _plots(output: Path, fit, balance, coast, mass, mass_kg, cfg, assumed, bus, df, counts
@@ -723,6 +812,7 @@ def run_stage(out: str | Path, cfg: dict, assumed: dict, aligned: Path | None = 
     if road is None and (out / "road.parquet").is_file():
         road = out / "road.parquet"
     df, _ = read_aligned(aligned)
+    df, used = longest_drive(df, cfg["max_gap_s"], cfg["max_fit_s"])
     road_df = read_road(road) if road is not None else None
     output.mkdir(parents=True, exist_ok=True)
     inputs = [p for p in (aligned, road, bus_toml) if p is not None and p.is_file()]
@@ -730,7 +820,7 @@ def run_stage(out: str | Path, cfg: dict, assumed: dict, aligned: Path | None = 
               else p.name for p in inputs]
     ident: dict = {}
     nid: list[dict] = []
-    counts: dict = {"rows": df.height}
+    counts: dict = {"rows": used["rows"], "drive": used}
     essential = ["mass_kg", "fuel_fit"]
     if not bus_toml.is_file():
         nid.append({"what": "mass, f, k, w", "why": f"no {bus_toml.name}: the maps stage wrote "
@@ -739,7 +829,9 @@ def run_stage(out: str | Path, cfg: dict, assumed: dict, aligned: Path | None = 
         write_json(doc, output / "roadload.json")
         return doc
     bus = load_bus(bus_toml)
-    grade, ident["grade_source"] = grade_along(col(df, "time_s"), road_df, col(df, "pitch_deg"))
+    grade, ident["grade_source"] = grade_along(col(df, "time_s"), road_df,
+                                               road_elevation_source(road), col(df, "pitch_deg"),
+                                               list(cfg["grade_sources"]))
     if road_df is None:
         nid.append({"what": "grade from road.parquet",
                     "why": f"no road.parquet; grade: {ident['grade_source']}"})
@@ -750,11 +842,19 @@ def run_stage(out: str | Path, cfg: dict, assumed: dict, aligned: Path | None = 
     if why is None:
         fit, part = _fuel_fit(df, bus, grade, cfg, assumed, counts)
         ident.update(part)
-        ident["bus_toml_updated"] = _write_bus(bus_toml, fit, mass_kg, estimated,
-                                               cfg["confidence"])
+        rejected = rejection(fit, cfg["max_final_fuel_diff_pct"])
+        ident["fuel_fit"]["rejected"] = rejected
+        ident["bus_toml_updated"] = _write_bus(bus_toml, None if rejected else fit, mass_kg,
+                                               estimated, cfg["confidence"])
+        if rejected:
+            _write_assumed(bus_toml, assumed, rejected)
+            nid.append({"what": "f, k, w into bus.toml", "why": rejected + "; bus.toml keeps "
+                                                                 "the assumed road load"})
     else:
         ident["fuel_fit"] = None
         nid.append({"what": "f, k, w (cumulative fuel)", "why": why})
+        ident["bus_toml_updated"] = _write_bus(bus_toml, None, mass_kg, estimated,
+                                               cfg["confidence"])
     coast = coasting_check(df, bus, mass_kg, grade, cfg, fit)
     ident["coasting_check"] = coast
     counts["coasting"] = coast["counts"]

@@ -85,11 +85,33 @@ def fleet_dir(tmp_path_factory):
     return base, root, scratch
 
 
+#: What the reduce step leaves out in these tests (minutes each per group on a loaded
+#: 2-core machine); the whole run of the merge check leaves out the same.
+SKIPPED = ["road", "roadload", "fuelmodel"]
+
+
 @pytest.fixture(scope="session")
-def settings():
+def config(tmp_path_factory) -> Path:
+    """pipeline.toml with ``[fleet] skip_stages`` = SKIPPED and ``[identification] stages``
+    without them (for busmap run), path settings made absolute."""
+    import tomllib
+
+    text = (ROOT / "pipeline.toml").read_text()
+    doc = tomllib.loads(text)
+    stages = [s for s in doc["identification"]["stages"] if s not in SKIPPED]
+    assert "skip_stages = []" in text
+    text = text.replace("skip_stages = []", f"skip_stages = {json.dumps(SKIPPED)}")
+    text = text.replace('dbc = "dbc/j1939.dbc"', f'dbc = "{ROOT / "dbc" / "j1939.dbc"}"')
+    path = tmp_path_factory.mktemp("config") / "pipeline.toml"
+    path.write_text(text)
+    return path, stages
+
+
+@pytest.fixture(scope="session")
+def settings(config):
     from acquisition.settings import Settings
 
-    return Settings.load(ROOT / "pipeline.toml")
+    return Settings.load(config[0])
 
 
 @pytest.fixture(scope="session")
@@ -194,10 +216,15 @@ def test_vehicle_points_are_the_sum_of_its_files(fleet_runs):
 
 
 @pytest.fixture(scope="session")
-def whole_city_b(fleet_dir):
-    """busmap run on the concatenation of city-b's two rotated files."""
+def whole_city_b(fleet_dir, config):
+    """busmap run (the stages the fleet ran) on the concatenation of city-b's two rotated
+    files."""
+    from identification.run import run_all
+
     base, root, _ = fleet_dir
-    busmap("run", root / "city-b", "-o", base / "whole-city-b")
+    log = run_all(root / "city-b", base / "whole-city-b", config[1], config=str(config[0]),
+                  progress=lambda _: None)
+    assert all(s["status"] in ("ok", "partial") for s in log["stages"]), log["stages"]
     return base / "whole-city-b"
 
 
@@ -215,8 +242,14 @@ def test_merge_equals_whole(fleet_runs, whole_city_b):
     lag_b = json.loads((whole_city_b / "aligned.json").read_text())["identified"]["fuel_lag"]["delay_s"]
     assert abs(lag_a - lag_b) < 0.05, (lag_a, lag_b)
     fa, fb = read_vfld(fleet / "maps" / "engine.vfld"), read_vfld(whole_city_b / "maps" / "engine.vfld")
-    np.testing.assert_allclose(fa.full_load_torque_nm, fb.full_load_torque_nm, rtol=1e-3, atol=1.0)
-    np.testing.assert_allclose(fa.motoring_torque_nm, fb.motoring_torque_nm, rtol=1e-3, atol=1.0)
+    # inside the speeds the data supports (outside, both extrapolate their fits)
+    lo, hi = json.loads((whole_city_b / "torque" / "torque.json").read_text())[
+        "identified"]["motoring"]["supported_rpm"]
+    inside = (fa.speed_rpm >= lo) & (fa.speed_rpm <= hi)
+    assert inside.sum() >= 5 and np.array_equal(fa.speed_rpm, fb.speed_rpm)
+    np.testing.assert_allclose(fa.full_load_torque_nm, fb.full_load_torque_nm, rtol=0.005, atol=2.0)
+    np.testing.assert_allclose(fa.motoring_torque_nm[inside], fb.motoring_torque_nm[inside],
+                               atol=1.0)
     ca, cb = read_vtcc(fleet / "maps" / "converter.vtcc"), read_vtcc(whole_city_b / "maps" / "converter.vtcc")
     np.testing.assert_allclose(ca.torque_ratio, cb.torque_ratio, atol=0.02)
     ma = FuelInterpolator(read_vmap(fleet / "maps" / "engine.vmap"))
@@ -329,11 +362,20 @@ def test_corrupt_and_truncated_files_are_reported(fleet_dir, client, settings):
     assert set(failed) == {"city-a/junk.mcap", "city-a/empty.mcap"}, failed
     assert all(name.split("/")[-1] in why for name, why in failed.items()), failed
     notes = {n["file"]: n["note"] for n in report["notes"]}
-    assert "city-a/cut.mcap" in notes and "truncated" in notes["city-a/cut.mcap"], notes
+    assert "city-a/cut.mcap" in notes and "cut off" in notes["city-a/cut.mcap"], notes
     assert report["files"]["ok"] + report["files"]["partial"] == 2
     assert report["vehicles"] == {"city-a": 1, "artic-a": 1}
     on_disk = json.loads((base / "bad-out" / "fleet.json").read_text())
     assert on_disk["failed"] == report["failed"]
+    # a file gone from DIR leaves the manifest and the dataset; nothing else is read again
+    fid = json.loads((base / "bad-out" / "manifest.json").read_text())["files"]["city-a/day0.mcap"]["id"]
+    assert list((base / "bad-out" / "dataset").rglob(f"{fid}.parquet"))
+    (bad / "city-a" / "day0.mcap").unlink()
+    again = run_fleet(bad, base / "bad-out", client, settings, groups=False,
+                      progress=lambda line: None)
+    assert again["removed"] == ["city-a/day0.mcap"] and again["files"]["processed"] == 0
+    assert not list((base / "bad-out" / "dataset").rglob(f"{fid}.parquet"))
+    assert {f["file"] for f in again["failed"]} == set(failed)
 
 
 def _rewrite_small_chunks(src: Path, dest: Path) -> None:

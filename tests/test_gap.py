@@ -33,7 +33,8 @@ CASES = {
     "fan": ({"ambient": 30.0, "fan": {"on_k": 361.15, "off_k": 357.15, "drive_ratio": 1.7}},
             {"fan"}, None, 0, ["cooling_fan"]),
     "aircon": ({"ambient": 28.0}, {"aircon"}, None, 0, ["aircon_compressor"]),
-    "air": ({"air": {"displacement_m3": 900e-6, "other_use_kg_per_s": 2.0e-3}},
+    "air": ({"air": {"displacement_m3": 700e-6, "brake_chamber_m3": 0.012,
+                     "other_use_kg_per_s": 1.5e-3}},
             {"air_compressor"}, None, 0, ["air_compressor"]),
     "grade": ({}, set(), "VDS.pitch_deg", 0, ["road_grade"]),
     "mass": ({}, set(), "VW", 90, ["passenger_mass", "vehicle_mass"]),
@@ -240,3 +241,31 @@ def test_candidate_fit_recovers_a_known_amplitude():
     assert fit["cv_improvement_pct"] > 50 and fit["cv_t"] > 3
     noise = fit_candidate(cand, rng.normal(0, 50.0, x.size), 6)
     assert noise["cv_improvement_pct"] < 3
+
+
+def test_gap_without_a_run_folder_is_a_one_line_error(tmp_path):
+    run = subprocess.run([*BUSMAP, "gap", "-o", str(tmp_path / "none")], cwd=REPO,
+                         capture_output=True, text=True)
+    assert run.returncode == 2
+    assert "no bus.toml and aligned.parquet" in run.stderr
+    assert "Traceback" not in run.stderr and len(run.stderr.strip().splitlines()) == 1
+
+
+def test_road_load_fitted_to_the_drive_fuel_is_not_the_baseline(tmp_path):
+    from identification.gap import baseline_bus_file
+
+    (tmp_path / "bus.toml").write_text(
+        '[vehicle]\nmass_kg = 15000.0\nf = 0.0\nk_s_per_m = 0.001\ncd = 0.7\n\n'
+        '[provenance]\n"vehicle.f" = "identified: roadload.json fuel_fit (cumulative fuel)"\n'
+        '"vehicle.k_s_per_m" = "identified: roadload.json fuel_fit (cumulative fuel)"\n'
+        '"vehicle.cd" = "assumed: pipeline.toml [identification.assumed] cd"\n',
+        encoding="utf-8")
+    path, restored = baseline_bus_file(tmp_path / "bus.toml", tmp_path / "gap.toml",
+                                       {"rolling_resistance_f": 0.008, "k_s_per_m": 0.0,
+                                        "cd": 0.6}, {"fitted_markers": ["fuel_fit"]})
+    import tomllib
+
+    vehicle = tomllib.loads(path.read_text(encoding="utf-8"))["vehicle"]
+    assert vehicle["f"] == 0.008 and vehicle["k_s_per_m"] == 0.0
+    assert vehicle["cd"] == 0.7  # assumed already: left alone
+    assert set(restored) == {"f", "k_s_per_m"}

@@ -11,9 +11,8 @@ fuel is then all explained by what the bus reports):
   rotating-mass factor than pipeline.toml assumes), ``--omit VW``: mass from the force balance.
 
 Both go through the whole `busmap run` (with --dem: the route's SRTM tile), in parallel.
-Tolerances: mass within 3 % and road-load force at 20 and 40 km/h within 5 % (the issue's);
-at 60 km/h, which these city drives reach but seldom hold, within 10 % and inside the
-stage's own 95 % confidence interval (about ±12 % there: the drive cannot tell it to 5 %).
+Tolerances are the issue's: mass within 3 %, road-load force at 20, 40 and 60 km/h within
+5 % (and inside the stage's own 95 % confidence intervals).
 """
 from __future__ import annotations
 
@@ -134,12 +133,11 @@ def test_road_load_force_within_5_percent(runs, label):
     assert [r["speed_km_per_h"] for r in rows] == [20.0, 40.0, 60.0]
     errors = {r["speed_km_per_h"]: r["force_n"] / truth_force_n(truth, r["speed_km_per_h"] / 3.6)
               - 1 for r in rows}
-    assert abs(errors[20.0]) <= 0.05 and abs(errors[40.0]) <= 0.05, errors
-    # 60 km/h: the route's top speed, seldom held; the drive tells the force there only to
-    # about ±12 % (the stage's own 95 % interval), so: within 10 %, and inside that interval.
-    top = rows[2]
-    assert abs(errors[60.0]) <= 0.10, errors
-    assert top["ci_n"][0] <= truth_force_n(truth, 60 / 3.6) <= top["ci_n"][1], (top, errors)
+    assert all(abs(e) <= 0.05 for e in errors.values()), errors
+    # the stage's own 95 % intervals hold the truth (at 60 km/h, seldom held on a city
+    # route, they are about ±10 % wide: the drive tells the force there less well)
+    for r in rows:
+        assert r["ci_n"][0] <= truth_force_n(truth, r["speed_km_per_h"] / 3.6) <= r["ci_n"][1], r
     # ... and the fit moved: the assumption (f 0.008, k = w = 0) is further off somewhere
     fit = doc["identified"]["fuel_fit"]
     assert (fit["f"], fit["k_s_per_m"], fit["w_s2_per_m2"]) != (0.008, 0.0, 0.0)
@@ -228,13 +226,16 @@ def test_cycle_takes_the_grade_from_road_parquet(runs, tmp_path):
     busmap("cycle", "--from-recording", out / "decoded", "--road", out / "road.parquet",
            "-o", tmp_path / "road.csv")
     busmap("cycle", "--from-recording", out / "decoded", "-o", tmp_path / "pitch.csv")
-    with_road = pl.read_csv(tmp_path / "road.csv", comment_prefix="#")
-    with_pitch = pl.read_csv(tmp_path / "pitch.csv", comment_prefix="#")
+    with_road = pl.read_csv(tmp_path / "road.csv", comment_prefix="#", infer_schema_length=None)
+    with_pitch = pl.read_csv(tmp_path / "pitch.csv", comment_prefix="#", infer_schema_length=None)
     road = pl.read_parquet(out / "road.parquet")
-    t0 = pl.read_parquet(out / "decoded" / "CCVS.parquet")["timestamp_s"].min()
+    # the trace starts at the first valid CCVS speed (a silent node sends CCVS as N/A)
+    ccvs = pl.read_parquet(out / "decoded" / "CCVS.parquet").drop_nulls("wheel_based_speed_km_per_h")
+    t0 = ccvs["timestamp_s"].min()
     expected = 100 * np.interp(with_road["time_s"].to_numpy() + t0, road["time_s"].to_numpy(),
                                road["grade"].to_numpy())
-    assert np.allclose(with_road["grade_pct"].to_numpy(), expected, atol=1e-6)
+    # within 0.01 %-points: the trace resamples the grade from the CCVS instants to its grid
+    assert np.allclose(with_road["grade_pct"].to_numpy(), expected, atol=0.01)
     assert not np.allclose(with_road["grade_pct"].to_numpy(), with_pitch["grade_pct"].to_numpy(),
                            atol=1e-3)
 
@@ -331,3 +332,39 @@ def test_settings_stamp_knows_the_new_stages():
     assert settings_of(settings, "road")["identification.road"]
     for stage in ("road", "roadload", "fuelmodel"):
         assert stage in STAGES and stage in settings.get("identification.stages")
+
+
+def test_grade_sources_in_their_order():
+    """road.parquet from a DEM first; VDS pitch before a GPS-altitude grade; level last."""
+    from identification.roadload import grade_along
+
+    t = np.arange(100.0)
+    road = pl.DataFrame({"time_s": t, "grade": np.full(100, 0.02)})
+    pitch = np.full(100, np.degrees(np.arctan(0.01)))
+    order = ["road_dem", "pitch", "road_gps", "level"]
+    g, src = grade_along(t, road, "road_dem", pitch, order)
+    assert np.allclose(g, 0.02) and "DEM" in src
+    g, src = grade_along(t, road, "road_gps", pitch, order)
+    assert np.allclose(g, 0.01) and "pitch" in src
+    g, src = grade_along(t, road, "road_gps", np.full(100, np.nan), order)
+    assert np.allclose(g, 0.02) and "GPS altitude" in src
+    g, src = grade_along(t, None, None, np.full(100, np.nan), order)
+    assert np.all(g == 0) and "level" in src
+    with pytest.raises(InputError, match="grade_sources"):
+        grade_along(t, road, "road_dem", pitch, ["lidar"])
+
+
+def test_a_fit_on_its_bound_is_not_taken():
+    from identification.roadload import rejection
+
+    class Fit:
+        lower = np.array([0.0, 0.0, -1e-3])
+        recorded_ = np.array([0.0, 4000.0])
+
+    fit = Fit()
+    fit.active_bounds_, fit.f_, fit.fuel_final_diff_g_ = ["f"], 0.0, 150.0
+    assert "lower bound" in rejection(fit, 1.0)
+    fit.active_bounds_, fit.f_ = [], 0.007
+    assert "3.8 %" in rejection(fit, 1.0)
+    fit.fuel_final_diff_g_ = 20.0
+    assert rejection(fit, 1.0) is None

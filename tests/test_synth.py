@@ -116,8 +116,13 @@ def test_clean_bus_decodes_to_truth_within_half_a_resolution(clean, cfg, plans):
             top = sig.offset + sig.valid_max_raw * sig.scale
             valid = ok & np.isfinite(expect)
             decoded = rows[sig_name].to_numpy(dtype=float)
+            step = sig.scale
+            if (name, sig_name) == ("EEC1", "actual_engine_torque_pct") and cfg["high_resolution_torque"]:
+                # SPN 513 carries the whole percent, SPN 4154 the eighths (J1939-71)
+                decoded = decoded + rows["actual_torque_high_res_pct"].to_numpy(dtype=float)
+                step = 0.125
             err = np.abs(decoded[valid] - np.clip(expect[valid], sig.offset, top))
-            assert err.max() <= sig.scale / 2 * (1 + 1e-9) + 1e-12, (name, sig_name, err.max())
+            assert err.max() <= step / 2 * (1 + 1e-9) + 1e-12, (name, sig_name, err.max())
             assert np.isnan(decoded[~np.isfinite(expect)]).all(), (name, sig_name)
             checked += 1
     assert checked > 40
@@ -136,7 +141,9 @@ def test_torque_signals_follow_the_engine(clean, bus):
     speed = np.interp(t, t_sim, sim["engine_speed_rpm"].to_numpy())
     assert np.abs(eec1["engine_speed_rpm"].to_numpy()[ok] - speed[ok]).max() <= 0.0625 + 1e-9
     indicated = np.interp(t, t_sim, sim["engine_indicated_torque_nm"].to_numpy()) / ref * 100
-    assert np.abs(eec1["actual_engine_torque_pct"].to_numpy()[ok] - indicated[ok]).max() <= 0.5 + 1e-9
+    # SPN 513 + SPN 4154 (fractional percent, 0.125 % steps)
+    actual = eec1["actual_engine_torque_pct"].to_numpy() + eec1["actual_torque_high_res_pct"].to_numpy()
+    assert np.abs(actual[ok] - indicated[ok]).max() <= 0.0625 + 1e-9
     eec3 = _main_rows(clean, "EEC3", 0)
     t3 = result.truth["EEC3"]["time_s"]
     pct513 = np.interp(t3, t_sim, sim["engine_indicated_torque_nm"].to_numpy()) / ref * 100
