@@ -42,7 +42,6 @@ import os
 import re
 import shutil
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 from acquisition.errors import BusmapError, InputError
@@ -483,13 +482,6 @@ def read_series(root: Path, out: Path, filename: str) -> tuple[dict[str, str], s
 
 
 # ---- the run ---------------------------------------------------------------------------------
-@dataclass
-class FleetRun:
-    """What :func:`run_fleet` did (also written to OUT/fleet.json)."""
-
-    report: dict = field(default_factory=dict)
-
-
 def load_manifest(out: Path) -> dict:
     doc = _read_json(out / MANIFEST)
     if doc is None or doc.get("version") != VERSION:

@@ -239,7 +239,11 @@ def rank_candidates(drive, windows, state, cfg) -> list[dict]:
             "_fit": fit, "_cand": cand,
         })
     out.sort(key=lambda c: (not c["accepted"], -(c["cv_improvement_pct"] if c["cv_improvement_pct"] is not None else -1e9)))
-    if not any(c["accepted"] for c in out) and cfg["pair_top"] >= 2:
+    # Pairs only when something strong was there but no single candidate could take it
+    # (one effect hidden behind another, e.g. behind a road load the identification bent).
+    strong = any(c["cv_improvement_pct"] is not None
+                 and c["cv_improvement_pct"] >= cfg["strong_cv_improvement_pct"] for c in out)
+    if not any(c["accepted"] for c in out) and strong and cfg["pair_top"] >= 2:
         pair = best_pair(out, r, k, cfg)
         if pair is not None:
             out.insert(0, pair)
@@ -501,7 +505,8 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
                                                    cat["air_leak_bar_per_s"]):
             params = {"ref_rpm": cat["air_ref_rpm"], "use_bar_per_application": use,
                       "leak_bar_per_s": leak, "refill_bar_per_rev": refill,
-                      "band_bar": cat["air_band_bar"]}
+                      "band_bar": cat["air_band_bar"],
+                      "pedal_deadband_pct": cat["air_pedal_deadband_pct"]}
             pre = _air_prepare(dict(ch), **params)
             if not pre[AIR_LOADED_CHANNEL].any():
                 continue
@@ -511,7 +516,8 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
         if air_vars:
             def loaded_share(p):
                 params = {k: p[k] for k in ("use_bar_per_application", "leak_bar_per_s",
-                                            "refill_bar_per_rev", "band_bar")}
+                                            "refill_bar_per_rev", "band_bar",
+                                            "pedal_deadband_pct")}
                 moving_or_idle = ch["engine_speed_rpm"] > 100.0
                 loaded = _air_prepare(dict(ch), **params)[AIR_LOADED_CHANNEL]
                 return float(loaded[moving_or_idle].mean()) if moving_or_idle.any() else 0.0

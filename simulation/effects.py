@@ -208,17 +208,35 @@ def aircon_cycling_power_w(engine_speed_rpm, channels=None, *, power_w, full_pow
 AIR_LOADED_CHANNEL = "air_compressor_loaded"
 
 
+def deadband(x: np.ndarray, width: float) -> np.ndarray:
+    """A backlash (play) of ``width``: the output follows the input only once it has moved
+    more than ``width`` away, so sensor noise on a held pedal makes no rises."""
+    if width <= 0:
+        return np.asarray(x, float)
+    out = np.empty(len(x))
+    level = float(x[0]) if len(x) else 0.0
+    for i, v in enumerate(np.asarray(x, float).tolist()):
+        if v > level + width:
+            level = v - width
+        elif v < level - width:
+            level = v + width
+        out[i] = level
+    return out
+
+
 def air_governor_loaded(time_s, engine_speed_rpm, brake_pedal_pct, *, use_bar_per_application,
-                        leak_bar_per_s, refill_bar_per_rev, band_bar) -> np.ndarray:
+                        leak_bar_per_s, refill_bar_per_rev, band_bar, pedal_deadband_pct=0.0
+                        ) -> np.ndarray:
     """1 where an air compressor's governor has it loaded, from the brake use (Bosch,
     *Automotive Handbook*, 9th ed., compressed-air brakes): every rise of the brake pedal
     (EBC1 SPN 521, %) draws ``use_bar_per_application`` × rise/100 from the reservoir, doors
     and leaks ``leak_bar_per_s``; loaded, the compressor refills ``refill_bar_per_rev`` per
     engine revolution; it loads when the deficit reaches ``band_bar`` (cut-out − cut-in) and
-    unloads when it is made up (hysteresis). Stepped along the trace (a state)."""
+    unloads when it is made up (hysteresis). The pedal passes a ``pedal_deadband_pct`` play
+    first (its sensor noise is no brake application). Stepped along the trace (a state)."""
     t = np.asarray(time_s, float)
     n = np.nan_to_num(np.asarray(engine_speed_rpm, float))
-    b = np.nan_to_num(np.asarray(brake_pedal_pct, float)) / 100.0
+    b = deadband(np.nan_to_num(np.asarray(brake_pedal_pct, float)), float(pedal_deadband_pct)) / 100.0
     dt = np.diff(t, prepend=t[0])
     rise = np.maximum(np.diff(b, prepend=b[0]), 0.0)
     draw = (rise * float(use_bar_per_application) + float(leak_bar_per_s) * dt).tolist()
@@ -237,8 +255,8 @@ def air_governor_loaded(time_s, engine_speed_rpm, brake_pedal_pct, *, use_bar_pe
 
 
 def _air_prepare(channels, *, use_bar_per_application, leak_bar_per_s, refill_bar_per_rev,
-                 band_bar, brake_channel="brake_pedal_pct", speed_channel="engine_speed_rpm",
-                 time_channel="time_s", **_):
+                 band_bar, pedal_deadband_pct=0.0, brake_channel="brake_pedal_pct",
+                 speed_channel="engine_speed_rpm", time_channel="time_s", **_):
     if AIR_LOADED_CHANNEL in channels:
         return channels
     need = [c for c in (time_channel, speed_channel, brake_channel) if c not in channels]
@@ -249,13 +267,15 @@ def _air_prepare(channels, *, use_bar_per_application, leak_bar_per_s, refill_ba
     out[AIR_LOADED_CHANNEL] = air_governor_loaded(
         channels[time_channel], channels[speed_channel], channels[brake_channel],
         use_bar_per_application=use_bar_per_application, leak_bar_per_s=leak_bar_per_s,
-        refill_bar_per_rev=refill_bar_per_rev, band_bar=band_bar)
+        refill_bar_per_rev=refill_bar_per_rev, band_bar=band_bar,
+        pedal_deadband_pct=pedal_deadband_pct)
     return out
 
 
 def air_compressor_power_w(engine_speed_rpm, channels=None, *, loaded_power_w, ref_rpm,
                            use_bar_per_application, leak_bar_per_s, refill_bar_per_rev,
-                           band_bar, unloaded_power_w=0.0, brake_channel="brake_pedal_pct",
+                           band_bar, unloaded_power_w=0.0, pedal_deadband_pct=0.0,
+                           brake_channel="brake_pedal_pct",
                            speed_channel="engine_speed_rpm", time_channel="time_s"
                            ) -> np.ndarray:
     """An air compressor loaded after brake use (:func:`air_governor_loaded`): loaded
@@ -302,7 +322,9 @@ def road_force_power_w(engine_speed_rpm, channels=None, *, efficiency, constant_
     + m_i a + m_g g sin(atan G) + Δm(t) (g (f cos θ + sin θ) + (1 + e) a), Δm(t) the extra
     mass of the stop-to-stop segment (passengers; segments start at ``segment_start_s``);
     P = ΔF v / η when it loads the engine, ΔF v η when it drives it (road-load equation of
-    Yılmazlar & Taymaz 2024 Eq. 3). The grade G is a channel, or a profile over distance
+    Yılmazlar & Taymaz 2024 Eq. 3). The mass terms (m_i a, Δm(...)) count only where they
+    pull (a > 0, or the mass's resistance > 0): decelerating, the brakes take a heavier bus's
+    extra force, not the engine. The grade G is a channel, or a profile over distance
     (``grade_profile`` at ``grade_distance_m``, e.g. from the altitude). W."""
     n = np.asarray(engine_speed_rpm, float)
     if len(grade_profile):
@@ -312,7 +334,9 @@ def road_force_power_w(engine_speed_rpm, channels=None, *, efficiency, constant_
     a = None
     if float(inertial_mass_kg) or len(segment_mass_kg):
         a = np.nan_to_num(_channel(channels, acceleration_channel, n))
-        force = force + float(inertial_mass_kg) * a
+    traction = np.zeros(n.shape)  # mass terms: only where they pull (braking: the brakes)
+    if float(inertial_mass_kg):
+        traction = traction + float(inertial_mass_kg) * np.maximum(a, 0.0)
     theta = 0.0
     if float(grade_mass_kg) or len(segment_mass_kg):
         grade = channels.get(grade_channel) if channels is not None else None
@@ -324,9 +348,10 @@ def road_force_power_w(engine_speed_rpm, channels=None, *, efficiency, constant_
         dm = np.asarray(segment_mass_kg, float)
         t = _channel(channels, time_channel, n)
         k = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, dm.size - 1)
-        force = force + dm[k] * (G_M_PER_S2 * (float(rolling_f) * np.cos(theta) + np.sin(theta))
-                                 + (1.0 + float(rotating_mass_factor)) * a)
-    p = force * v
+        per_kg = (G_M_PER_S2 * (float(rolling_f) * np.cos(theta) + np.sin(theta))
+                  + (1.0 + float(rotating_mass_factor)) * a)
+        traction = traction + dm[k] * np.maximum(per_kg, 0.0)
+    p = (force + traction) * v
     eta = float(efficiency)
     return np.where(_running(n), np.where(p > 0, p / eta, p * eta), 0.0)
 
@@ -363,7 +388,8 @@ register_form("aircon_cycling", aircon_cycling_power_w,
 register_form("air_compressor_governor", air_compressor_power_w,
               required=("loaded_power_w", "ref_rpm", "use_bar_per_application",
                         "leak_bar_per_s", "refill_bar_per_rev", "band_bar"),
-              optional=("unloaded_power_w", "brake_channel", "speed_channel", "time_channel"),
+              optional=("unloaded_power_w", "pedal_deadband_pct", "brake_channel",
+                        "speed_channel", "time_channel"),
               prepare=_air_prepare)
 register_form("gated_power", gated_power_w, required=("power_w", "channel"),
               optional=("low", "high"))
