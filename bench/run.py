@@ -13,6 +13,7 @@ from bench import bench_decode, bench_foxglove, bench_fuelmap, bench_identify, b
 from bench import bench_hybrid  # noqa: E402
 from bench import bench_gap  # noqa: E402
 from bench import bench_fleet  # noqa: E402
+from bench import bench_accuracy  # noqa: E402
 from bench.common import save  # noqa: E402
 
 
@@ -29,6 +30,7 @@ def main() -> int:
         "hybrid": bench_hybrid.run(settings.get("simulation.study.hybrid.minutes")),
         "gap": bench_gap.run(settings.get("bench.gap_minutes")),
         "fleet": bench_fleet.run(settings),
+        "accuracy": bench_accuracy.run(settings.get("bench.accuracy_minutes"), settings.get("bench.accuracy_seeds")),
     }
     for name, result in results.items():
         path = save(name, result)

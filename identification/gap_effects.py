@@ -454,7 +454,9 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
         if np.nanmax(state_ch) >= 1:
             base = {"n0_rpm": cat["fan_n0_rpm"], "engage_channel": "fan_drive_state",
                     "on_above": 1.0}
-            fan_vars.append(lin.variant("fan_cubic", base, ("power_w",), [0.0], [inf]))
+            share = round(float(np.nanmean(state_ch >= 1.0)), 4)
+            fan_vars.append(lin.variant("fan_cubic", {**base, "default_engaged_share": share},
+                                        ("power_w",), [0.0], [inf]))
             if "fan_speed_rpm" in ch and np.nanmax(ch["fan_speed_rpm"]) > 0:
                 fan_vars.append(lin.variant("fan_cubic", {**base, "speed_channel": "fan_speed_rpm"},
                                             ("power_w",), [0.0], [inf]))
@@ -464,9 +466,11 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
         if "coolant_temp_degc" in ch:
             for sw in cat["fan_coolant_switch_degc"]:
                 if np.nanmax(ch["coolant_temp_degc"]) >= sw:
+                    share = round(float(np.nanmean(ch["coolant_temp_degc"] >= sw)), 4)
                     fan_vars.append(lin.variant(
                         "fan_cubic", {"n0_rpm": cat["fan_n0_rpm"],
-                                      "engage_channel": "coolant_temp_degc", "on_above": sw},
+                                      "engage_channel": "coolant_temp_degc", "on_above": sw,
+                                      "default_engaged_share": share},
                         ("power_w",), [0.0], [inf]))
             fan_why = "the coolant never reached a switch point"
     if fan_vars:
@@ -510,6 +514,7 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
             pre = _air_prepare(dict(ch), **params)
             if not pre[AIR_LOADED_CHANNEL].any():
                 continue
+            params["default_loaded_share"] = round(float(pre[AIR_LOADED_CHANNEL].mean()), 4)
             air_vars.append(lin.variant("air_compressor_governor", params,
                                         ("loaded_power_w", "unloaded_power_w"),
                                         [0.0, 0.0], [inf, inf], channels=pre))

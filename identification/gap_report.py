@@ -45,6 +45,29 @@ def _plots(out: Path, drive, windows, measured_w, baseline, final) -> list[tuple
     return files
 
 
+def _ranking_plot(out: Path, rankings: list) -> list[tuple[str, str]]:
+    """Held-out improvement of every candidate fitted, per step (accepted in green)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    for k, ranking in enumerate(rankings, start=1):
+        rows = [c for c in ranking if c["cv_improvement_pct"] is not None][::-1]
+        if not rows:
+            continue
+        fig, ax = plt.subplots(figsize=(8, 0.3 * len(rows) + 1.2))
+        ax.barh([c["effect"] for c in rows], [max(c["cv_improvement_pct"], -20) for c in rows],
+                color=["tab:green" if c["accepted"] else "tab:gray" for c in rows])
+        ax.set(xlabel="held-out SSE improvement (%)", title=f"Candidates, step {k}")
+        fig.tight_layout()
+        fig.savefig(out / "gap" / f"ranking_{k}.png", dpi=100)
+        plt.close(fig)
+        files.append((f"gap/ranking_{k}.png", f"Candidate ranking, step {k}"))
+    return files
+
+
 def _table(rows: list[dict], keys: list[str]) -> str:
     head = "".join(f"<th>{html.escape(k)}</th>" for k in keys)
     body = "".join("<tr>" + "".join(f"<td>{html.escape(_fmt(r.get(k)))}</td>" for k in keys)
@@ -84,8 +107,11 @@ def write_html(out: Path, report: dict, drive, windows, measured_w, baseline, fi
     parts.append(_table(rows, list(rows[0]) if rows else ["step"]))
     for file, title in plots:
         parts.append(f"<h3>{html.escape(title)}</h3><img src='{file}' width='100%'>")
+    ranking_plots = dict(_ranking_plot(out, report["rankings"]))
     for k, ranking in enumerate(report["rankings"], start=1):
         parts.append(f"<h2>Candidate ranking, step {k}</h2>")
+        if f"gap/ranking_{k}.png" in ranking_plots:
+            parts.append(f"<img src='gap/ranking_{k}.png'>")
         parts.append(_table(ranking, ["effect", "accepted", "cv_improvement_pct", "cv_t",
                                       "delta_bic", "why", "parameters"]))
     for key, title in (("regimes_before", "Residual by regime and band, before"),

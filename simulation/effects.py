@@ -169,13 +169,20 @@ def _channel(channels, name: str, like: np.ndarray) -> np.ndarray:
 
 
 def fan_cubic_power_w(engine_speed_rpm, channels=None, *, power_w, n0_rpm, engage_channel=None,
-                      on_above=0.5, speed_channel=None) -> np.ndarray:
+                      on_above=0.5, speed_channel=None, default_engaged_share=None
+                      ) -> np.ndarray:
     """A cooling fan by the fan affinity law P = P0 (n / n0)³ (Bleier, *Fan Handbook*, 1998),
     n the engine speed (a fan driven at a fixed ratio) or the measured fan speed
     (``speed_channel``, e.g. FD SPN 1639 ``fan_speed_rpm``), engaged where the channel
     ``engage_channel`` is at or above ``on_above`` (FD SPN 1638 ``fan_drive_state`` ≥ 1, or the
-    coolant temperature ET1 SPN 110 above a switch point); always engaged without one. W."""
+    coolant temperature ET1 SPN 110 above a switch point); always engaged without one. On a
+    cycle without those channels (a SORT cycle), ``default_engaged_share`` × the engine-speed
+    power (the share it was engaged on the drive it was fitted to). W."""
     n = np.asarray(engine_speed_rpm, float)
+    have = lambda c: c is None or (channels is not None and c in channels)  # noqa: E731
+    if default_engaged_share is not None and not (have(engage_channel) and have(speed_channel)):
+        power = float(power_w) * (np.maximum(n, 0.0) / float(n0_rpm)) ** 3
+        return np.where(_running(n), float(default_engaged_share) * power, 0.0)
     speed = n if speed_channel is None else np.nan_to_num(_channel(channels, speed_channel, n))
     on = np.ones(n.shape, bool) if engage_channel is None else \
         np.nan_to_num(_channel(channels, engage_channel, n), nan=-np.inf) >= float(on_above)
@@ -191,12 +198,16 @@ def aircon_cycling_power_w(engine_speed_rpm, channels=None, *, power_w, full_pow
     ``period_s`` (from ``phase_s``), the duty rising with the ambient temperature (table
     ``duty`` over ``duty_ambient_degc``, AMB SPN 171; linear, held at the ends); power when
     engaged ∝ compressor speed up to ``full_power_rpm`` (Yılmazlar & Taymaz 2024, §2.4).
-    ``period_s = 0``: the clutch's phase is not known, the mean power duty × P. W."""
+    ``period_s = 0`` (or a cycle without a time channel): the mean power duty × P; a cycle
+    without the ambient channel: the table's median temperature. W."""
     n = np.asarray(engine_speed_rpm, float)
     x, y = _table_of(duty_ambient_degc, duty, "duty")
-    amb = _channel(channels, ambient_channel, n)
+    if channels is not None and ambient_channel in channels:
+        amb = _channel(channels, ambient_channel, n)
+    else:  # a cycle without AMB: the table's own temperature (the drive it was fitted on)
+        amb = np.full(n.shape, float(np.median(x)))
     d = np.clip(np.interp(np.nan_to_num(amb, nan=float(np.median(x))), x, y), 0.0, 1.0)
-    if float(period_s) > 0:
+    if float(period_s) > 0 and channels is not None and time_channel in channels:
         t = _channel(channels, time_channel, n)
         share = (np.mod(t - float(phase_s), float(period_s)) / float(period_s) < d).astype(float)
     else:
@@ -260,6 +271,8 @@ def _air_prepare(channels, *, use_bar_per_application, leak_bar_per_s, refill_ba
     if AIR_LOADED_CHANNEL in channels:
         return channels
     need = [c for c in (time_channel, speed_channel, brake_channel) if c not in channels]
+    if need and _.get("default_loaded_share") is not None:
+        return channels  # a cycle without brake use: the share loaded on the fitted drive
     if need:
         raise BusmapError(f"the cycle has no channel(s) {', '.join(need)} (the air compressor "
                           "effect needs them)")
@@ -275,14 +288,19 @@ def _air_prepare(channels, *, use_bar_per_application, leak_bar_per_s, refill_ba
 def air_compressor_power_w(engine_speed_rpm, channels=None, *, loaded_power_w, ref_rpm,
                            use_bar_per_application, leak_bar_per_s, refill_bar_per_rev,
                            band_bar, unloaded_power_w=0.0, pedal_deadband_pct=0.0,
-                           brake_channel="brake_pedal_pct",
+                           default_loaded_share=None, brake_channel="brake_pedal_pct",
                            speed_channel="engine_speed_rpm", time_channel="time_s"
                            ) -> np.ndarray:
     """An air compressor loaded after brake use (:func:`air_governor_loaded`): loaded
     ``loaded_power_w``, unloaded ``unloaded_power_w``, both at ``ref_rpm`` and ∝ engine speed
     (delivery ∝ speed at a fixed displacement). W."""
     n = np.asarray(engine_speed_rpm, float)
-    loaded = _channel(channels, AIR_LOADED_CHANNEL, n)
+    if channels is not None and AIR_LOADED_CHANNEL in channels:
+        loaded = _channel(channels, AIR_LOADED_CHANNEL, n)
+    elif default_loaded_share is not None:
+        loaded = np.full(n.shape, float(default_loaded_share))
+    else:
+        loaded = _channel(channels, AIR_LOADED_CHANNEL, n)
     power = (loaded * float(loaded_power_w) + (1.0 - loaded) * float(unloaded_power_w)) \
         * n / float(ref_rpm)
     return np.where(_running(n), power, 0.0)
@@ -380,7 +398,8 @@ def _check_segments(p: dict) -> None:
 
 
 register_form("fan_cubic", fan_cubic_power_w, required=("power_w", "n0_rpm"),
-              optional=("engage_channel", "on_above", "speed_channel"), check=_check_law)
+              optional=("engage_channel", "on_above", "speed_channel", "default_engaged_share"),
+              check=_check_law)
 register_form("aircon_cycling", aircon_cycling_power_w,
               required=("power_w", "full_power_rpm", "duty_ambient_degc", "duty"),
               optional=("period_s", "phase_s", "ambient_channel", "time_channel"),
@@ -388,8 +407,8 @@ register_form("aircon_cycling", aircon_cycling_power_w,
 register_form("air_compressor_governor", air_compressor_power_w,
               required=("loaded_power_w", "ref_rpm", "use_bar_per_application",
                         "leak_bar_per_s", "refill_bar_per_rev", "band_bar"),
-              optional=("unloaded_power_w", "pedal_deadband_pct", "brake_channel",
-                        "speed_channel", "time_channel"),
+              optional=("unloaded_power_w", "pedal_deadband_pct", "default_loaded_share",
+                        "brake_channel", "speed_channel", "time_channel"),
               prepare=_air_prepare)
 register_form("gated_power", gated_power_w, required=("power_w", "channel"),
               optional=("low", "high"))
