@@ -439,6 +439,9 @@ def run_gap(out: Path, settings, *, recording: Path | None = None, dem: Path | N
         if partner is not None:  # found jointly: its partner is the next step
             state, effects = _add_partner(partner, winner, state, effects, bus, bus_path, drive,
                                           windows, measured_w, cfg, steps, out, progress)
+        if len(effects) - len(bus.effects) >= 2:
+            state, effects = _refit(effects, bus, bus_path, drive, windows, measured_w, cfg,
+                                    state, steps, out, progress)
     final_tables = gap_tables.regime_table(drive, windows, state.residual, cfg)
     verdict = gap_tables.verdict(steps, final_tables, state, cfg)
     if steps:
@@ -461,6 +464,34 @@ def run_gap(out: Path, settings, *, recording: Path | None = None, dem: Path | N
                                    encoding="utf-8")
     gap_report.write_html(out, report, drive, windows, measured_w, baseline, state)
     return report
+
+
+def _refit(effects, bus, bus_path, drive, windows, measured_w, cfg, state, steps, out,
+           progress):
+    """Re-fit the added effects' amplitudes together (gap_effects.refit_amplitudes); kept
+    when the re-simulated residual is smaller, recorded in the last step."""
+    from identification import gap_effects
+
+    start = time.perf_counter()
+    own = [e for e in effects if e not in bus.effects]
+    new = gap_effects.refit_amplitudes(own, drive, windows, state, cfg)
+    trial = evaluate(bus.replace(effects=tuple(bus.effects) + tuple(new)), drive, windows,
+                     measured_w, cfg)
+    kept = trial.metrics["fuel_rate_rmse_g_per_h"] < state.metrics["fuel_rate_rmse_g_per_h"]
+    steps[-1]["refit"] = {
+        "kept": kept, "elapsed_s": round(time.perf_counter() - start, 3),
+        "amplitudes": {e.name: {k: e.parameters[k] for k in gap_effects.AMPLITUDES.get(e.form, {})
+                                if k in e.parameters} for e in new},
+        "after": trial.metrics}
+    if not kept:
+        return state, effects
+    steps[-1]["after"] = trial.metrics
+    path = out / steps[-1]["bus_file"]
+    gap_effects.write_bus_with_effects(bus_path, path, new, out)
+    progress(f"        amplitudes re-fitted together: RMSE "
+             f"{trial.metrics['fuel_rate_rmse_g_per_h']:7.0f} g/h  cumulative "
+             f"{trial.metrics['cumulative_fuel_error_pct']:+6.2f} %")
+    return trial, list(bus.effects) + new
 
 
 def _add_partner(partner, winner, state, effects, bus, bus_path, drive, windows, measured_w,

@@ -843,6 +843,44 @@ def to_effect(winner: dict, step: int) -> Effect:
                   f"{ev['cv']}), ΔBIC {ev['delta_bic']:.0f}", False)
 
 
+#: The amplitudes (linear parameters) of each form the gap fits; ``True``: may not go below 0.
+AMPLITUDES = {"fan_cubic": {"power_w": True}, "aircon_cycling": {"power_w": True},
+              "air_compressor_governor": {"loaded_power_w": True, "unloaded_power_w": True},
+              "constant_power": {"power_w": False}, "gated_power": {"power_w": False},
+              "road_force": {"constant_n": False, "linear_n_s_per_m": False,
+                             "quadratic_n_s2_per_m2": False, "inertial_mass_kg": False,
+                             "grade_mass_kg": False}}
+
+
+def refit_amplitudes(effects: list[Effect], drive, windows, state, cfg) -> list[Effect]:
+    """The amplitudes of the effects added so far, re-fitted together on the residual of
+    the model that has them all (each was fitted alone, on the residual before the next;
+    one that took part of another's share gives it back). Their other parameters stay."""
+    from dataclasses import replace
+
+    lin = Linearisation(drive, windows, state, cfg)
+    cols, index, lo = [], [], []
+    for j, e in enumerate(effects):
+        for name, nonneg in AMPLITUDES.get(e.form, {}).items():
+            value = e.parameters.get(name)
+            if not isinstance(value, (int, float)) or value == 0:
+                continue
+            unit = {**e.parameters, **{k: (1.0 if k == name else 0.0)
+                                       for k in AMPLITUDES[e.form] if k in e.parameters}}
+            cols.append(lin.features(Effect("unit", e.form, unit).power_w(lin.n, lin.channels)))
+            index.append((j, name))
+            lo.append(-float(value) if nonneg else -np.inf)
+    if not cols:
+        return effects
+    X = np.column_stack(cols)
+    delta = _solve(X.T @ X, X.T @ state.residual, np.asarray(lo), np.full(len(cols), np.inf))
+    out = list(effects)
+    for (j, name), d in zip(index, delta):
+        params = {**out[j].parameters, name: float(f"{out[j].parameters[name] + d:.6g}")}
+        out[j] = replace(out[j], parameters=params)
+    return out
+
+
 def write_bus_with_effects(bus_path, dest, effects, out) -> None:
     """``bus.toml`` with ``effects`` appended as ``[[effects]]`` tables, written to ``dest``;
     the map paths are made relative to ``dest``'s folder."""

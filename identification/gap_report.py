@@ -105,6 +105,14 @@ def write_html(out: Path, report: dict, drive, windows, measured_w, baseline, fi
              "cumulative after %": s["after"]["cumulative_fuel_error_pct"],
              "fits s": s["timings_s"]["candidate_fits"]} for s in report["steps"]]
     parts.append(_table(rows, list(rows[0]) if rows else ["step"]))
+    for st in report["steps"]:
+        if "refit" in st:
+            r = st["refit"]
+            parts.append(f"<p>After step {st['step']} the amplitudes of the effects added so far "
+                         f"were re-fitted together ({'kept' if r['kept'] else 'not kept'}): "
+                         f"{html.escape(_fmt(r['amplitudes']))}; RMSE "
+                         f"{r['after']['fuel_rate_rmse_g_per_h']:.0f} g/h, cumulative "
+                         f"{r['after']['cumulative_fuel_error_pct']:+.2f} %</p>")
     for file, title in plots:
         parts.append(f"<h3>{html.escape(title)}</h3><img src='{file}' width='100%'>")
     ranking_plots = dict(_ranking_plot(out, report["rankings"]))
