@@ -2,9 +2,10 @@
 was made from: the fuel map at the operating points the bus visited, beside a naive
 baseline, and the fuel-signal delay. Used by the end-to-end tests and by `make bench`.
 
-The truth side reads the synthetic bus's own files (truth.vmap, truth.json,
+The truth side reads the synthetic bus's own files (truth.vmap, .vfld, .vtcc, truth.json,
 truth_trace.parquet); the identified side only the run folder's files (maps/engine.vmap,
-fuelmap/fuelmap.json, outliers/clean.parquet, points/samples.parquet, aligned.json).
+fuelmap/fuelmap.json, outliers/clean.parquet, points/samples.parquet, aligned.json,
+torque/torque.json, driveline/driveline.json, converter/converter.json).
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from scipy.interpolate import griddata
 
 from acquisition.settings import SHIPPED, Settings
 from simulation.engine import FuelInterpolator
-from simulation.maps import read_map
+from simulation.maps import read_map, read_vfld, read_vtcc
 
 
 def visited_points(run: Path, truth: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -74,3 +75,52 @@ def fuel_delay_error_s(run: Path, truth: Path) -> float:
     """Estimated minus true mean delay of the LFE fuel-rate signal, s."""
     found = json.loads((Path(run) / "aligned.json").read_text())["identified"]["fuel_lag"]["delay_s"]
     return float(found) - float(json.loads((Path(truth) / "truth.json").read_text())["fuel_signal_delay_s"])
+
+
+def _stage(run: Path, name: str) -> dict:
+    return json.loads((Path(run) / name / f"{name}.json").read_text())["identified"]
+
+
+def curves_accuracy(run: Path, truth: Path) -> dict:
+    """Full-load curve (largest |relative error| where the data support it) and motoring
+    curve (largest |error| N m where supported) of torque/torque.json against truth.vfld."""
+    ident, vfld = _stage(run, "torque"), read_vfld(Path(truth) / "truth.vfld")
+    out = {}
+    for key, true_col, rel in (("full_load", vfld.full_load_torque_nm, True),
+                               ("motoring", vfld.motoring_torque_nm, False)):
+        c = ident[key]
+        n, t, ex = (np.array(c[k], float) for k in ("speed_rpm", "torque_nm", "extrapolated"))
+        n, t = n[~ex.astype(bool)], t[~ex.astype(bool)]
+        true = np.interp(n, vfld.speed_rpm, true_col)
+        err = np.abs(t / true - 1) * 100 if rel else np.abs(t - true)
+        out[key] = {"supported_rpm": c["supported_rpm"], "points": int(len(n)),
+                    ("max_abs_pct" if rel else "max_abs_nm"): round(float(err.max()), 3)}
+    return out
+
+
+def driveline_accuracy(run: Path, truth: Path) -> dict:
+    """Gear ratios (largest |relative error|) and r_dyn / i_axle against truth.json."""
+    ident = _stage(run, "driveline")
+    vehicle = json.loads((Path(truth) / "truth.json").read_text())["vehicle"]
+    got = {r["gear"]: r["ratio"] for r in ident["gear_ratios"]}
+    errs = [abs(got[g] / r - 1) * 100 for g, r in enumerate(vehicle["gear_ratios"], 1) if g in got]
+    k_true = vehicle["wheel_radius_m"] / vehicle["axle_ratio"]
+    return {"gears_found": len(got), "gears_true": len(vehicle["gear_ratios"]),
+            "gear_ratio_max_abs_pct": round(max(errs), 3),
+            "radius_over_axle_abs_pct": round(
+                abs(ident["wheel_radius_over_axle_ratio_m"] / k_true - 1) * 100, 3)}
+
+
+def converter_accuracy(run: Path, truth: Path) -> dict:
+    """μ(ν) RMSE and the largest |relative error| of MP1000 over the identified ν bins,
+    against truth.vtcc."""
+    ident, vtcc = _stage(run, "converter"), read_vtcc(Path(truth) / "truth.vtcc")
+    nu = np.array(ident["speed_ratio"])
+    mu_true = np.interp(nu, vtcc.speed_ratio, vtcc.torque_ratio)
+    mp_true = np.interp(nu, vtcc.speed_ratio, vtcc.mp1000_nm)
+    return {"bins": int(len(nu)), "speed_ratio_range": [round(float(nu.min()), 3),
+                                                        round(float(nu.max()), 3)],
+            "torque_ratio_rmse": round(float(np.sqrt(np.mean(
+                (np.array(ident["torque_ratio"]) - mu_true) ** 2))), 4),
+            "mp1000_max_abs_pct": round(float(np.max(np.abs(
+                np.array(ident["mp1000_nm"]) / mp_true - 1))) * 100, 3)}

@@ -1,19 +1,34 @@
 """`busmap fleet` on this machine: the map step with 1 and with 2 Dask workers on the same
-files, the reduce step, and the overhead against `busmap run` on one file.
+files, its cost per stage (align runs twice per file), the reduce step, the bytes per file,
+and the overhead against `busmap run` on one file.
 
 Files: ``[fleet.bench] files`` synthetic recordings of ``minutes`` each (busmap synth,
-two vehicles, one day apart). Measured: the map step's wall time and frames per second
-(decode → align → points per file as Dask tasks on a LocalCluster; the cluster's start
-apart), the peak resident memory of each worker process, the bytes each file moves (read:
-its MCAP; written to shared storage: its dataset and part files; to the scheduler: the
-pickled task result), the reduce step's wall time per group, and `busmap fleet` on one
-file against `busmap run` on it (both as commands, wall time). docs/fleet.md turns these
-into the cost model of a 100-bus month.
+two vehicles, one day apart), padded to ``frames_per_hour`` with copies of every frame from
+other source addresses (bench_identify.padded: other ECUs sending the same messages, the
+~7 M frames an hour of a real bus; 0 keeps synth's rate). Measured:
+
+* the map step (scan, phase 1, the fuel-lag fits, phase 2; the cluster's start apart): wall
+  time, frames per second, and the CPU seconds of the worker processes
+  (``getrusage(RUSAGE_SELF)`` in each worker, all its threads; the scheduler and the client
+  in this process counted apart), hence frames per core-second — the figure that holds on
+  a loaded machine, where wall time does not;
+* the peak resident memory of each worker process;
+* the seconds of each step of a file's task summed over the files (manifest ``stages``):
+  decode, the halo's edges, the extended tables, align for the fit inputs (phase 1),
+  moving the tables into the dataset, align with the vehicle's delay (phase 2), points;
+* bytes per file: its MCAP (read), what it writes to shared storage (dataset and part, by
+  kind) and what crosses the network as task arguments and results (fleet.json
+  ``throughput.task_bytes``: pickled, Dask's own messages apart);
+* the reduce step's wall time per group, and `busmap fleet` on one file against
+  `busmap run` on it (both as commands, wall time).
+
+docs/fleet.md turns these into the cost model of a 100-bus month.
 """
 from __future__ import annotations
 
 import json
-import pickle
+import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -28,9 +43,11 @@ from acquisition.settings import Settings  # noqa: E402
 BUSMAP = str(Path(sys.executable).with_name("busmap"))
 START_NS = 1765000000000000000
 DAY_NS = 86400 * 10**9
+#: The per-file steps in the order a file's tasks run them (identification/fleet.py).
+STEPS = ("decode", "halo", "extend", "align_inputs", "dataset", "align", "points")
 
 
-def _synth(root: Path, n_files: int, minutes: float) -> list[Path]:
+def _synth(root: Path, n_files: int, minutes: float, frames_per_hour: float) -> list[Path]:
     procs, files = [], []
     for k in range(n_files):
         vehicle, day = f"bench-{k % 2}", k // 2
@@ -45,14 +62,36 @@ def _synth(root: Path, n_files: int, minutes: float) -> list[Path]:
             raise RuntimeError(f"busmap synth failed: {p.stderr.read()[-1000:]}")
     for src, dest in files:
         dest.parent.mkdir(parents=True, exist_ok=True)
-        src.rename(dest)
+        if frames_per_hour > 0:
+            _pad(src, dest, frames_per_hour)
+        else:
+            src.rename(dest)
     return [dest for _, dest in files]
 
 
-def _peak_rss_mb() -> float:
-    import resource
+def _pad(src: Path, dest: Path, frames_per_hour: float) -> None:
+    """The recording with copies of its frames from other source addresses, up to
+    ``frames_per_hour`` over its span; its metadata (the vehicle) kept."""
+    from acquisition.frames import concat
+    from acquisition.mcap_format import McapFrameWriter, iter_batches, read_metadata
+    from bench.bench_identify import padded
 
+    frames = concat(list(iter_batches(src)))
+    span_h = (int(frames.timestamp_ns[-1]) - int(frames.timestamp_ns[0])) / 3.6e12
+    big = padded(frames, int(frames_per_hour * span_h))
+    with McapFrameWriter(dest, metadata=read_metadata(src)["busmap.recording"]) as writer:
+        for start in range(0, len(big), 1_000_000):
+            writer.write(big.take(slice(start, start + 1_000_000)))
+    src.unlink()
+
+
+def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 def _map_step(root: Path, out: Path, settings, workers: int) -> dict:
@@ -61,54 +100,102 @@ def _map_step(root: Path, out: Path, settings, workers: int) -> dict:
     t0 = time.perf_counter()
     client, cluster = make_client(settings, workers=workers)
     started = time.perf_counter() - t0
+    load = os.getloadavg()[0]
     try:
+        cpu0, own0 = client.run(_cpu_s), _cpu_s()
         report = run_fleet(root, out, client, settings, groups=False, progress=lambda _: None)
+        cpu1, own1 = client.run(_cpu_s), _cpu_s()
         rss = sorted(client.run(_peak_rss_mb).values())
     finally:
         client.close()
         cluster.close()
     t = report["throughput"]
+    cpu = sum(cpu1[w] - cpu0[w] for w in cpu1)
     return {"workers": workers, "cluster_start_s": round(started, 2), "map_s": t["map_s"],
             "frames": t["frames"], "frames_per_s": t["frames_per_s"],
             "frames_per_s_per_worker": round(t["frames_per_s"] / workers, 1),
-            "worker_peak_rss_mb": [round(r, 1) for r in rss]}
+            "worker_cpu_s": round(cpu, 2),
+            "frames_per_core_s": round(t["frames"] / cpu, 1),
+            "scheduler_and_client_cpu_s": round(own1 - own0, 2),
+            "worker_peak_rss_mb": [round(r, 1) for r in rss],
+            "load_average_1min": [round(load, 2), round(os.getloadavg()[0], 2)],
+            "task_bytes": t["task_bytes"]}
 
 
-def _bytes_per_file(out: Path, files: list[Path]) -> dict:
+def _steps(out: Path, hours: float) -> dict:
+    """Seconds of each step of the files' tasks, summed over the files, and per recorded
+    hour; the share of align (it runs twice per file)."""
     manifest = json.loads((out / "manifest.json").read_text())["files"]
-    dataset = sum(f.stat().st_size for f in (out / "dataset").rglob("*.parquet"))
-    aligned = sum(f.stat().st_size for f in (out / "dataset" / "aligned").rglob("*.parquet"))
-    parts = sum(f.stat().st_size for f in (out / "parts").rglob("*") if f.is_file())
-    result = [len(pickle.dumps(json.loads((out / r["part"] / "result.json").read_text())))
-              for r in manifest.values()]
+    total = {s: 0.0 for s in STEPS}
+    for r in manifest.values():
+        for s in STEPS:
+            total[s] += float((r["stages"].get(s) or {}).get("elapsed_s") or 0.0)
+    whole = sum(total.values())
+    align = total["align_inputs"] + total["align"]
+    return {"seconds": {s: round(v, 3) for s, v in total.items()},
+            "seconds_per_recorded_hour": {s: round(v / hours, 3) for s, v in total.items()},
+            "align_twice_s": round(align, 3), "align_twice_share": round(align / whole, 3),
+            "second_align_share": round(total["align_inputs"] / whole, 3)}
+
+
+def _size(paths) -> int:
+    return sum(f.stat().st_size for f in paths if f.is_file())
+
+
+def _bytes_per_file(out: Path, files: list[Path], wire: dict) -> dict:
+    manifest = json.loads((out / "manifest.json").read_text())["files"]
     n = len(files)
     frames = sum(r["frames"] for r in manifest.values())
-    return {"mcap_read": sum(f.stat().st_size for f in files) // n,
-            "dataset_written": dataset // n, "aligned_of_which": aligned // n,
-            "part_written": parts // n, "result_to_scheduler": sum(result) // n,
-            "frames": frames // n, "mcap_bytes_per_frame": round(sum(f.stat().st_size for f in files) / frames, 2),
-            "aligned_rows": sum(r["rows"] for r in manifest.values()) // n}
+    mcap = _size(files)
+    dataset = _size((out / "dataset").rglob("*.parquet"))
+    aligned = _size((out / "dataset" / "aligned").rglob("*.parquet"))
+    parts = {k: 0 for k in ("extended", "halo", "fuel_lag_inputs", "points", "other")}
+    for f in (out / "parts").rglob("*"):
+        if f.is_file():
+            kind = f.relative_to(out / "parts").parts[1]
+            kind = kind.removesuffix(".parquet") if kind != "points" else kind
+            parts[kind if kind in parts else "other"] += f.stat().st_size
+    per_file = {k: v for k, v in wire.items() if k in ("scan", "files", "fuel_lag", "points")}
+    return {"mcap_read": mcap // n, "frames": frames // n,
+            "mcap_bytes_per_frame": round(mcap / frames, 2),
+            "written": dataset // n + sum(parts.values()) // n,
+            "dataset_written": dataset // n, "decoded_tables": (dataset - aligned) // n,
+            "aligned": aligned // n,
+            "part_written": {k: v // n for k, v in parts.items()},
+            "aligned_rows": sum(r["rows"] for r in manifest.values()) // n,
+            "to_workers_per_file": sum(w["args_bytes"] for w in per_file.values()) // n,
+            "to_client_per_file": sum(w["result_bytes"] for w in per_file.values()) // n,
+            "task_bytes": per_file}
 
 
 def _timed(*args) -> float:
     t0 = time.perf_counter()
     res = subprocess.run([BUSMAP, *map(str, args)], capture_output=True, text=True,
-                         env={"MPLBACKEND": "Agg", **__import__("os").environ})
+                         env={**os.environ, "MPLBACKEND": "Agg"})
     if res.returncode != 0:
         raise RuntimeError(f"busmap {' '.join(map(str, args))}: {res.stderr[-1500:]}")
     return round(time.perf_counter() - t0, 2)
 
 
+def _versions() -> dict:
+    from importlib.metadata import version
+
+    return {p: version(p) for p in ("dask", "distributed")}
+
+
 def run(settings) -> dict:
     n_files = int(settings.get("fleet.bench.files"))
     minutes = float(settings.get("fleet.bench.minutes"))
+    per_hour = float(settings.get("fleet.bench.frames_per_hour"))
     with tempfile.TemporaryDirectory(prefix="busmap-bench-fleet-") as tmp:
         tmp = Path(tmp)
-        files = _synth(tmp, n_files, minutes)
+        files = _synth(tmp, n_files, minutes, per_hour)
         root = tmp / "fleet"
         one = _map_step(root, tmp / "out1", settings, 1)
         two = _map_step(root, tmp / "out2", settings, 2)
-        traffic = _bytes_per_file(tmp / "out2", files)
+        manifest = json.loads((tmp / "out2" / "manifest.json").read_text())["files"]
+        hours = sum(r["end_ns"] - r["start_ns"] for r in manifest.values()) / 3.6e12
+        steps = _steps(tmp / "out1", hours)
         # the reduce step on the map step's parts (2 workers): a vehicle per group
         from identification.fleet import make_client, run_fleet
 
@@ -118,19 +205,25 @@ def run(settings) -> dict:
         finally:
             client.close()
             cluster.close()
-        groups = [{"group": f"{g['kind']}/{g['name']}", "files": g["files"], "s": g["elapsed_s"]}
-                  for g in full["groups"]]
+        traffic = _bytes_per_file(tmp / "out2", files, two["task_bytes"])
+        groups = [{"group": f"{g['kind']}/{g['name']}", "files": g["files"], "s": g["elapsed_s"],
+                   "stages": g["stages"]} for g in full["groups"]]
         single = tmp / "single"
         single.mkdir()
         (single / files[0].name).symlink_to(files[0])
         run_s = _timed("run", files[0], "-o", tmp / "run-one")
         fleet_s = _timed("fleet", single, "-o", tmp / "fleet-one", "--workers", "1")
     return {
-        "files": n_files, "minutes_per_file": minutes,
+        "files": n_files, "minutes_per_file": minutes, "recorded_hours": round(hours, 3),
+        "frames_per_hour": round(one["frames"] / hours),
+        "versions": _versions(),
+        "command": ".venv/bin/python bench/bench_fleet.py (make bench runs it too)",
         "map_step": {"1_worker": one, "2_workers": two,
                      "speedup_2_over_1": round(two["frames_per_s"] / one["frames_per_s"], 2)},
+        "steps_1_worker": steps,
         "bytes_per_file": traffic,
-        "reduce_step": {"groups": groups, "reduce_s": full["throughput"]["reduce_s"]},
+        "reduce_step": {"groups": groups, "reduce_s": full["throughput"]["reduce_s"],
+                        "task_bytes": full["throughput"]["task_bytes"].get("groups")},
         "one_file": {"busmap_run_s": run_s, "busmap_fleet_1_worker_s": fleet_s,
                      "overhead_s": round(fleet_s - run_s, 2),
                      "overhead_pct": round(100 * (fleet_s - run_s) / run_s, 1)},

@@ -120,15 +120,38 @@ def read_claims(folder: str | Path) -> pl.DataFrame | None:
 
 
 # ---- source selection --------------------------------------------------------------------
+def silent_gaps(tables: dict[str, pl.DataFrame], min_gap_s: float) -> np.ndarray:
+    """(start, end) times, s, of every stretch longer than ``min_gap_s`` in which no frame
+    of any of ``tables`` was heard: the logger or the bus was off (between drives, between
+    the days of a multi-day folder). Shape (gaps, 2)."""
+    stamps = [tb["timestamp_s"].to_numpy() for tb in tables.values() if tb.height]
+    if not stamps:
+        return np.empty((0, 2))
+    t = np.unique(np.concatenate(stamps))
+    i = np.flatnonzero(np.diff(t) > min_gap_s)
+    return np.stack([t[i], t[i + 1]], axis=1)
+
+
+def active_span_s(t0: float, t1: float, gaps: np.ndarray | None) -> float:
+    """The time in [t0, t1] the bus was heard, s: the span less the silent ``gaps`` in it."""
+    span = t1 - t0
+    if gaps is None or not len(gaps):
+        return span
+    overlap = np.clip(np.minimum(gaps[:, 1], t1) - np.maximum(gaps[:, 0], t0), 0.0, None)
+    return span - float(overlap.sum())
+
+
 def choose_source(table: pl.DataFrame, signals: list[str], claims: pl.DataFrame | None,
-                  min_rate_hz: float) -> dict | None:
+                  min_rate_hz: float, gaps: np.ndarray | None = None) -> dict | None:
     """The source address that really sends this message, and the candidates rejected.
 
     A candidate whose signals are all null (a node that sends every SPN as 0xFF "not
     available", J1939-71 §5.1.4), that lost its address claim (J1939-81 "cannot claim") or
     sends slower than ``min_rate_hz`` is rejected; of the rest the one with the most valid
-    frames wins. Returns ``{source_address, frames, rate_hz, reason, rejected}`` or None
-    when no candidate is left."""
+    frames wins. The rate is over the time the bus was heard (:func:`active_span_s` with
+    the recording's silent ``gaps``), so that the nights of a multi-day folder do not make
+    a 1 Hz sender look like one frame an hour. Returns ``{source_address, frames, rate_hz,
+    reason, rejected}`` or None when no candidate is left."""
     present = [s for s in signals if s in table.columns]
     if table.height == 0 or not present:
         return None
@@ -142,7 +165,7 @@ def choose_source(table: pl.DataFrame, signals: list[str], claims: pl.DataFrame 
         lost = set(claims.filter(pl.col("cannot_claim"))["source_address"].to_list())
     candidates, rejected = [], []
     for row in per_sa.iter_rows(named=True):
-        span = row["t1"] - row["t0"]
+        span = active_span_s(row["t0"], row["t1"], gaps)
         rate = (row["frames"] - 1) / span if span > 0 else None
         entry = {"source_address": f"0x{row['source_address']:02X}", "frames": row["frames"],
                  "valid_frames": row["valid"], "rate_hz": None if rate is None else round(rate, 3)}
@@ -299,15 +322,46 @@ class FuelLag:
     samples_: int = field(default=0, init=False)
 
     def fit(self, t_engine, speed_rpm, indicated_nm, t_fuel, fuel) -> "FuelLag":
+        return self.fit_inputs(self.inputs(t_engine, speed_rpm, indicated_nm, t_fuel, fuel))
+
+    def inputs(self, t_engine, speed_rpm, indicated_nm, t_fuel, fuel,
+               own: tuple[float, float] | None = None) -> pl.DataFrame:
+        """What the fit reads: on the absolute grid ``k``·step_s (so that recordings cut
+        anywhere land on the same grid points), ``w`` engine speed (rad/s / 100), ``p``
+        indicated power (kW / 1000) and ``y`` the LFE rate; rows where all three are NaN
+        left out, and with ``own`` = (t0, t1) only the grid points in [t0, t1). The inputs
+        of consecutive pieces of a recording, concatenated, are the whole's (each piece
+        read with enough of its neighbours: the resampling reaches 1 s), so that the fit of
+        many files is :meth:`fit_inputs` of their concatenation (busmap fleet)."""
         t0, t1 = t_engine[0], min(t_engine[-1], t_fuel[-1])
-        grid = np.arange(t0, t1, self.step_s)
+        k = np.arange(math.ceil(t0 / self.step_s), math.ceil(t1 / self.step_s), dtype=np.int64)
+        grid = k * self.step_s
         w = resample_linear(t_engine, speed_rpm, grid, 1.0) * 2 * math.pi / 60 / 100.0
         p = resample_linear(t_engine, indicated_nm, grid, 1.0) * w / 10.0
         y = resample_linear(t_fuel, fuel, grid, 1.0)
+        keep = np.isfinite(w) | np.isfinite(p) | np.isfinite(y)
+        if own is not None:
+            keep &= (grid >= own[0]) & (grid < own[1])
+        return pl.DataFrame({"k": k[keep], "w": w[keep], "p": p[keep], "y": y[keep]})
+
+    def fit_inputs(self, inputs: pl.DataFrame) -> "FuelLag":
+        """Fit to :meth:`inputs` (of one recording, or concatenated over many). A silence
+        longer than the response's reach is shortened to that reach, so that the fit does
+        not depend on how long the bus was off (nor a multi-day folder make a multi-day
+        FFT)."""
+        inputs = inputs.sort("k")
+        margin = int(math.ceil(2 * self.max_s / self.step_s)) + 1
+        if inputs.height < 200:
+            return self
+        pos = np.concatenate([[0], np.cumsum(np.minimum(np.diff(inputs["k"].to_numpy()),
+                                                        margin + 1))])
+        n = int(pos[-1]) + 1
+        w, p, y = (np.full(n, np.nan) for _ in range(3))
+        w[pos], p[pos], y[pos] = (inputs[c].to_numpy() for c in ("w", "p", "y"))
+        grid = np.arange(n)
         feats = np.stack([p, p * p, w, w * w])
         ok = np.isfinite(feats).all(axis=0) & np.isfinite(y)
         # edges: the response reaches max_s back, and the shift wraps round the FFT
-        margin = int(math.ceil(2 * self.max_s / self.step_s)) + 1
         ok[:margin] = False
         ok[-margin:] = False
         if ok.sum() < 200:
@@ -327,6 +381,16 @@ class FuelLag:
         self.correlation_ = float(np.corrcoef(pred[ok], y[ok])[0, 1])
         self.samples_ = int(ok.sum())
         return self
+
+    def summary(self) -> dict:
+        """aligned.json ``fuel_lag`` (delay_s None before a successful fit)."""
+        if not math.isfinite(self.delay_s_):
+            return {"delay_s": None, "dead_time_s": None, "time_constant_s": None,
+                    "method": None, "correlation": None}
+        return {"delay_s": round(self.delay_s_, 4), "dead_time_s": round(self.dead_time_s_, 4),
+                "time_constant_s": round(self.time_constant_s_, 4),
+                "method": "FOPDT least squares on a quadratic of indicated power and speed",
+                "correlation": round(self.correlation_, 5), "samples": self.samples_}
 
     def _spectrum(self, n: int):
         size = 1 << int(math.ceil(math.log2(2 * n)))
@@ -373,16 +437,24 @@ class FuelLag:
 class Aligned:
     table: pl.DataFrame
     report: dict
+    fuel_lag_inputs: pl.DataFrame | None = None
 
 
-def align(folder: str | Path, cfg: dict, assumed: dict) -> Aligned:
+def align(folder: str | Path, cfg: dict, assumed: dict, *, fuel_lag: dict | None = None,
+          own: tuple[float, float] | None = None) -> Aligned:
     """The aligned table and the ``identified``/``counts``/``not_identified`` parts of
     aligned.json, from a decoded folder. ``cfg`` is [identification.align], ``assumed``
-    [identification.assumed] of pipeline.toml."""
+    [identification.assumed] of pipeline.toml.
+
+    The grid is on absolute multiples of ``dt_s`` (a recording cut in two aligns onto the
+    whole's grid points). ``fuel_lag``: a fuel-signal delay fitted elsewhere (busmap fleet:
+    once over all of a vehicle's files) used instead of fitting one; ``own`` = (t0, t1):
+    the fuel-lag inputs (``Aligned.fuel_lag_inputs``) kept only in [t0, t1)."""
     started = time.perf_counter()
     messages = sorted({c[1] for c in CHANNELS} | {"EC1", "VW"})
     tables = read_decoded(folder, messages)
     claims = read_claims(folder)
+    gaps = silent_gaps(tables, cfg["active_gap_s"])
     sources, series, missing, not_identified = {}, {}, {}, []
     spikes, why_missing = {}, {}
     for name in messages:
@@ -392,7 +464,8 @@ def align(folder: str | Path, cfg: dict, assumed: dict) -> Aligned:
         if name == "VW":
             signals = ["axle_weight_kg"]
         table = tables.get(name)
-        choice = None if table is None else choose_source(table, signals, claims, cfg["min_rate_hz"])
+        choice = None if table is None else choose_source(table, signals, claims, cfg["min_rate_hz"],
+                                                            gaps)
         if choice is None or choice["source_address"] is None:
             why = "no frames" if choice is None else "no plausible sender: " + "; ".join(
                 f"{r['source_address']} {r['why']}" for r in choice["rejected"])
@@ -420,7 +493,7 @@ def align(folder: str | Path, cfg: dict, assumed: dict) -> Aligned:
         raise InputError("no known J1939 message with a plausible sender in this folder",
                          path=folder)
     dt = cfg["dt_s"]
-    grid = t_start + dt * np.arange(int(math.floor((t_end - t_start) / dt + 1e-9)) + 1)
+    grid = dt * np.arange(math.ceil(t_start / dt), math.floor(t_end / dt) + 1, dtype=np.int64)
     cols: dict[str, np.ndarray] = {"time_s": grid}
     raw: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for col, msg, sig, scale, kind in CHANNELS:
@@ -454,19 +527,17 @@ def align(folder: str | Path, cfg: dict, assumed: dict) -> Aligned:
     derived = derive(cols, ref["value"], cfg, assumed, friction)
     cols.update(derived)
 
-    fuel_lag = {"delay_s": None, "dead_time_s": None, "time_constant_s": None,
-                "method": None, "correlation": None}
+    lag = FuelLag(cfg["fuel_lag_step_s"], cfg["fuel_lag_max_s"], cfg["fuel_lag_tau_step_s"])
+    lag_inputs = None
     if "fuel_rate_l_per_h" in raw and "actual_torque_pct" in raw and ref["value"]:
-        lag = FuelLag(cfg["fuel_lag_step_s"], cfg["fuel_lag_max_s"], cfg["fuel_lag_tau_step_s"])
         t_e, n_e = raw["engine_speed_rpm"]
         t_q, q = raw["actual_torque_pct"]
         tq = resample_linear(t_q, q * ref["value"] / 100.0, t_e, cfg["max_gap_s"])
-        lag.fit(t_e, n_e, tq, *raw["fuel_rate_l_per_h"])
-        if math.isfinite(lag.delay_s_):
-            fuel_lag = {"delay_s": round(lag.delay_s_, 4), "dead_time_s": round(lag.dead_time_s_, 4),
-                        "time_constant_s": round(lag.time_constant_s_, 4),
-                        "method": "FOPDT least squares on a quadratic of indicated power and speed",
-                        "correlation": round(lag.correlation_, 5), "samples": lag.samples_}
+        lag_inputs = lag.inputs(t_e, n_e, tq, *raw["fuel_rate_l_per_h"], own=own)
+        if fuel_lag is None:
+            lag.fit_inputs(lag_inputs)
+    if fuel_lag is None or lag_inputs is None:
+        fuel_lag = lag.summary()
     if fuel_lag["delay_s"] is None:
         if "LFE" in series:
             not_identified.append({"what": "fuel-signal delay",
@@ -504,7 +575,27 @@ def align(folder: str | Path, cfg: dict, assumed: dict) -> Aligned:
         status = "partial"
     report = {"status": status, "identified": identified, "not_identified": not_identified,
               "counts": counts, "elapsed_s": round(time.perf_counter() - started, 3)}
-    return Aligned(table, report)
+    return Aligned(table, report, lag_inputs)
+
+
+def with_friction_curve(table: pl.DataFrame, friction_cfg: dict) -> tuple[pl.DataFrame, dict]:
+    """An aligned table's ``engine_map_torque_nm`` and ``engine_friction_torque_nm`` made
+    again from the :class:`FrictionCurve` fitted to its own rows, as :func:`align` makes
+    them: for a table concatenated from recordings aligned one by one (busmap fleet), the
+    curve of the whole instead of each piece's. Returns (table, the curve's summary)."""
+    col = lambda c: table[c].cast(pl.Float64).fill_null(np.nan).to_numpy()
+    speed, raw = col("engine_speed_rpm"), col("engine_friction_raw_torque_nm")
+    curve = FrictionCurve(friction_cfg["degree"], friction_cfg["min_samples"])
+    if np.isfinite(col("reference_torque_nm")).any():
+        curve.fit(friction_bins(speed, raw, friction_cfg["bin_rpm"]))
+    friction_nm = raw
+    if curve.coef_ is not None:
+        friction_nm = np.where(np.isfinite(col("friction_torque_pct")), curve.predict(speed), np.nan)
+    map_nm = col("engine_indicated_torque_nm") - friction_nm
+    return table.with_columns(
+        pl.Series("engine_map_torque_nm", map_nm, dtype=pl.Float64).fill_nan(None),
+        pl.Series("engine_friction_torque_nm", friction_nm, dtype=pl.Float64).fill_nan(None)
+    ), curve.summary()
 
 
 def reference_torque(ec1: pl.DataFrame | None, cfg: dict) -> tuple[dict, dict | None]:

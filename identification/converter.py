@@ -23,7 +23,9 @@ remaining efficiency factor (median ratio there). As in the bus model
 (:mod:`simulation.vehicle`), a locked converter's engine inertia is part of the effective
 rotating mass; with the converter open it is on the pump side and taken out by J dω/dt.
 Gears never seen locked take s_g of the nearest gear that was. Samples with the service
-brake applied, shifting, or at too low speed or pump torque are left out (counted).
+brake applied, shifting, near a lockup engagement or release, or at too low speed or pump
+torque are left out (counted). A gear the converter is never locked in (first gear, as a
+rule) has no s_g of its own: its coupling plateau gives it (:func:`coupling_plateau`).
 Every ν bin gives μ and MP1000 as medians with their IQR and n.
 """
 from __future__ import annotations
@@ -117,7 +119,12 @@ def signals(df: pl.DataFrame, meta: dict, driveline: dict, cfg: dict, assumed: d
     driving = np.where(gear >= 1, gear, np.nan)
     shifting = (col(df, "shift_in_process") == 1) | (
         near_change(t, driving, cfg["shift_guard_s"]) if np.isfinite(driving).any() else False)
+    # Engaging or opening, the lockup clutch slips under control: neither the converter's
+    # law nor the locked coupling holds, and the engine speed's swing makes J dω/dt large.
+    lock = col(df, "lockup_engaged")
+    locking = near_change(t, lock, cfg["lockup_guard_s"]) if np.isfinite(lock).any() else False
     return {"t": t, "n_p": n_p, "n_t": n_t, "nu": n_t / n_p, "brake_nm": brake,
+            "locking": locking,
             "pump_nm": brake - inertia * domega, "inertia_nm": inertia * domega_p,
             "pump_instant_nm": brake_p - inertia * domega_p,
             "gear": gear, "i_g": i_g, "k_m": driveline.get("wheel_radius_over_axle_ratio_m"),
@@ -234,6 +241,7 @@ def converter_points(s: dict, model: ForceBalance, cfg: dict, keep_index: bool =
     # Each step keeps what the one before kept and passed its test; the rejections counted
     # under the step's name.
     tests = [("braking", ~s["braking"]), ("shifting", ~s["shifting"]),
+             ("lockup_change", ~s["locking"]),
              ("too_slow", s["v"] >= cfg["min_converter_speed_m_per_s"]),
              ("low_pump_torque", np.minimum(s["pump_nm"], s["pump_instant_nm"]) >= cfg["min_pump_torque_nm"]),
              # Fast run-ups: the engine's inertia takes much of its torque, and the
@@ -261,6 +269,62 @@ def converter_points(s: dict, model: ForceBalance, cfg: dict, keep_index: bool =
     if keep_index:
         pts = pts.with_columns(index=pl.Series(np.flatnonzero(use)))
     return pts, counts
+
+
+def coupling_plateau(pts: pl.DataFrame, cfg: dict) -> dict | None:
+    """The torque ratio's level above the coupling point in these points: ν-bin medians
+    split at ν_c into a falling branch (a parabola) and a plateau (its median c), ν_c where
+    the two fit best (least squares).
+
+    In a Trilok converter's coupling range the stator freewheels and μ = 1 (VDI 2153;
+    Naunheimer et al., *Automotive Transmissions*, 2011, §8.3): where this gear's μ levels
+    off at c ≠ 1 instead, its efficiency factor s_g is off by c. None where fewer than
+    ``min_coupling_bins`` bins lie on the plateau, fewer than four below it, or no split has
+    a falling branch (dropping at least ``min_branch_drop`` onto it) next to a plateau
+    flatter than ``max_plateau_slope_share`` of its slope."""
+    nu, mu = pts["speed_ratio"].to_numpy(), pts["torque_ratio"].to_numpy()
+    k = np.floor(nu / cfg["speed_ratio_bin"]).astype(int)
+    bins = [(np.median(nu[k == b]), np.median(mu[k == b])) for b in np.unique(k)
+            if (k == b).sum() >= cfg["min_bin_samples"]]
+    if len(bins) < cfg["min_coupling_bins"] + 4:
+        return None
+    x, y = np.array(bins).T
+    best = None
+    for split in range(4, len(x) - cfg["min_coupling_bins"] + 1):
+        c = float(np.median(y[split:]))
+        branch = np.polyfit(x[:split], y[:split], 2)
+        sse = float(np.sum((np.polyval(branch, x[:split]) - y[:split]) ** 2)
+                    + np.sum((y[split:] - c) ** 2))
+        # A plateau is flat next to the branch falling onto it (data that stop short of
+        # the coupling point have none).
+        fall = np.polyval(np.polyder(branch), x[split - 1])
+        flat = abs(np.polyfit(x[split:], y[split:], 1)[0]) <= cfg["max_plateau_slope_share"] * -fall
+        drop = np.polyval(branch, x[0]) - c  # a converter multiplies torque, a coupling not
+        if fall < 0 and flat and drop >= cfg["min_branch_drop"] and (best is None or sse < best[0]):
+            best = (sse, float(x[split]), c, split)
+    if best is None:
+        return None
+    return {"coupling_speed_ratio": best[1], "plateau_torque_ratio": best[2],
+            "bins_on_plateau": len(x) - best[3]}
+
+
+def calibrate_unlocked_gears(pts: pl.DataFrame, model: "ForceBalance", cfg: dict) -> dict:
+    """s_g of each driving gear the force balance never saw locked, from its coupling
+    plateau (:func:`coupling_plateau`), in place in ``model.gear_scale_``; what was done per
+    gear. A gear without a plateau keeps the nearest locked gear's s_g, and says so."""
+    done = {}
+    for g in sorted({int(v) for v in pts["gear"].unique().to_list()} - set(model.gear_scale_)):
+        near = float(model.scale(np.array([g]))[0])
+        plateau = coupling_plateau(pts.filter(pl.col("gear") == g), cfg)
+        if plateau is None or abs(plateau["plateau_torque_ratio"] - 1) > cfg["max_coupling_correction"]:
+            done[g] = {"gear_scale": near, "source": "nearest locked gear (no usable coupling "
+                       "plateau)", "plateau": plateau}
+            continue
+        done[g] = {"gear_scale": near / plateau["plateau_torque_ratio"],
+                   "source": "coupling plateau: μ = 1 above the coupling point (VDI 2153)",
+                   **plateau}
+        model.gear_scale_[g] = done[g]["gear_scale"]
+    return done
 
 
 def bin_points(pts: pl.DataFrame, cfg: dict) -> dict:
@@ -363,6 +427,10 @@ def _identify(df, meta, driveline, cfg, assumed, out, ident, nid, counts) -> Non
     if lead["lead_s"]:
         s = signals(df, meta, driveline, cfg, assumed, lead_s=lead["lead_s"])
     pts, counts["points"] = converter_points(s, model, cfg)
+    if np.isfinite(model.coef_).all() and len(pts):
+        ident["unlocked_gears"] = calibrate_unlocked_gears(pts, model, cfg)
+        pts, counts["points"] = converter_points(s, model, cfg)
+        ident["force_balance"]["gear_scale"] = model.gear_scale_
     pts.write_parquet(out / "points.parquet")
     binned = bin_points(pts, cfg)
     if not binned["n"]:

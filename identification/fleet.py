@@ -1,30 +1,40 @@
 """``busmap fleet DIR -o OUT``: the identification stages over a whole fleet, on Dask.
 
-Map step, one Dask task per recording (:func:`process_file`, a pure function of the file's
-path): decode → align → points exactly as ``busmap run`` runs them (through the same stage
-commands, :func:`identification.run.run_stage`), into ``OUT/parts/<id>/`` (``id`` = the
-first 16 hex digits of the file's SHA-256, so that a renamed or copied file is the same
-part). The decoded tables and the aligned table then move into a hive-partitioned parquet
-dataset, ``OUT/dataset/<table>/vehicle=<v>/date=<YYYY-MM-DD>/<id>.parquet``, that polars,
-DuckDB or Spark read without busmap. Only a small summary (frames, statuses, fuel lag,
-where the part is) travels back to the scheduler.
+The result for one vehicle is that of ``busmap run`` on the concatenation of its files, to
+floating-point noise (docs/fleet.md, "Merge equals whole"). Per file, as Dask tasks:
 
-Reduce step, one Dask task per vehicle and per series (:func:`process_group`): the per-bin
-sufficient statistics of the group's files are summed (:func:`identification.points.
+- :func:`scan_file`: SHA-256, vehicle, time span (the MCAP chunk index).
+- :func:`prepare_file` (phase 1): decode (the tables into a hive-partitioned parquet
+  dataset, ``OUT/dataset/<table>/vehicle=<v>/date=<YYYY-MM-DD>/<id>.parquet``, that polars,
+  DuckDB or Spark read without busmap), plus the *halo*: the edges (:func:`halo_s`) of
+  the vehicle's previous and next files, since a logger's rotation cuts a continuous
+  stream of frames; the fuel-lag fit's inputs of the grid points the file owns.
+- :func:`fit_vehicle_lag`: one fuel-signal delay per vehicle, fitted to its files'
+  concatenated inputs (align.FuelLag.fit_inputs), as ``busmap run`` fits it on the whole.
+- :func:`finish_file` (phase 2): align with that delay on the absolute grid, points of
+  the owned samples (labelled with the halo around them), the owned aligned rows into the
+  dataset. Only a small summary (frames, statuses, fuel lag, where the part is) travels
+  back to the scheduler.
+
+Reduce step, one Dask task per vehicle and per series (:func:`process_group`): the
+per-bin sufficient statistics of the group's files are summed (:func:`identification.points.
 merge_points`, exact), the aligned samples the torque, driveline and converter stages fit
-on are read back from the dataset on shared storage (what a real cluster has; at most
-``[fleet] max_aligned_rows`` of them, files spread evenly over the group's time, counted),
-and the remaining stages run through the same commands as ``busmap run``, so that
-``OUT/<vehicle>/`` and ``OUT/series/<name>/`` are run folders (docs/identification.md).
+on are read back from the dataset on shared storage (what a real cluster has; a vehicle's
+all, a series' at most ``[fleet] max_aligned_rows``, files spread evenly over the group's
+time, counted), and the remaining stages run through the same commands as ``busmap run``,
+so that ``OUT/<vehicle>/`` and ``OUT/series/<name>/`` are run folders
+(docs/identification.md).
 
 Why those stages read samples and are not reduced to statistics of their own: their fits
 (gear-ratio clusters, full-load envelopes, converter ν bins) belong to their modules; the
 aligned table is 10 Hz whatever the bus's frame rate (≈ 5 MB an hour, a tenth of a real
 bus's MCAP), so reading a bounded share of it per group costs less than one file's decode.
 
-Incremental: ``OUT/manifest.json`` holds every file's path, size, mtime, SHA-256 and where
-its part is; a file whose size and mtime are unchanged is not read again, and a group whose
-members and settings are unchanged is not merged again. Bad files (corrupt, truncated, no
+Incremental: ``OUT/manifest.json`` holds every file's path, size, mtime, SHA-256, its halo
+and where its part is, and every vehicle's fuel delay; a file whose size and mtime and
+neighbours within its halo are unchanged is not decoded again; a vehicle with a new file
+gets its delay fitted again and its files' phase 2 run again; a group whose members'
+points and settings are unchanged is not merged again. Bad files (corrupt, truncated, no
 vehicle in the metadata) are reported in ``OUT/fleet.json`` with their name and reason.
 
 Dask: ``dask.distributed`` (https://distributed.dask.org): a ``LocalCluster`` of worker
@@ -38,6 +48,7 @@ import datetime as _dt
 import hashlib
 import io
 import json
+import math
 import os
 import re
 import shutil
@@ -100,97 +111,303 @@ def _stage_parser():
     return _PARSER
 
 
-def process_file(path: str, out: str, config: str, settings_key: str = "") -> dict:
-    """Decode, align and bin one recording into ``OUT/parts/<id>`` and the dataset.
-
-    Returns the small summary the scheduler keeps: ``status`` (``ok``, ``partial``: some
-    stage could not run, ``failed``: nothing usable, with ``reason``), ``vehicle``,
-    ``date``, ``frames``, ``sha256``, ``id``, the stage statuses, the fuel-signal delay,
-    ``notes`` (e.g. a truncated file), the worker and process that did it."""
-    os.environ.setdefault("MPLBACKEND", "Agg")
-    started = time.perf_counter()
-    out_p = Path(out)
+def _guarded(path: str, work) -> dict:
+    """``work()`` with a bad file reported (``status`` failed, ``reason``) instead of
+    raised; a storage error (OSError) raised, so that Dask retries the task."""
     result = {"path": str(path), "status": "failed", "pid": os.getpid(), "worker": _worker()}
-    _mark_attempt(out_p, path)
+    started = time.perf_counter()
     try:
-        st = os.stat(path)
-        result.update(size=st.st_size, mtime_ns=st.st_mtime_ns)
-        result.update(_process(Path(path), out_p, config, settings_key))
+        result.update(work())
     except BusmapError as exc:
         result["reason"] = str(exc)
     except OSError:
-        raise  # storage: Dask retries the task
+        raise
     except Exception as exc:  # noqa: BLE001 - an unreadable file must not stop the fleet
         result["reason"] = f"{path}: unreadable: {type(exc).__name__}: {exc}"
     result["elapsed_s"] = round(time.perf_counter() - started, 3)
     return result
 
 
-def _process(path: Path, out: Path, config: str, settings_key: str) -> dict:
-    from acquisition.mcap_format import read_metadata, sha256_file, summarize
+def scan_file(path: str) -> dict:
+    """What the plan needs of a file before any work (a cheap task: the summary's chunk
+    index): size, mtime, SHA-256, vehicle, first and last frame time."""
+    def work():
+        from acquisition.mcap_format import read_metadata, sha256_file, summarize
+
+        st = os.stat(path)
+        vehicle = vehicle_of(read_metadata(path))
+        if vehicle is None:
+            raise InputError("no vehicle in the recording's metadata (busmap.recording vehicle)",
+                             path=path)
+        info = summarize(path)
+        if not info["frames"]:
+            raise InputError("no CAN frames" + (f" ({info['lost'].get(str(path))})"
+                                                if info["truncated"] else ""), path=path)
+        sha = sha256_file(path)
+        return {"status": "scanned", "size": st.st_size, "mtime_ns": st.st_mtime_ns,
+                "sha256": sha, "id": sha[:16], "vehicle": vehicle,
+                "date": utc_date(info["start_ns"]), "start_ns": info["start_ns"],
+                "end_ns": info["end_ns"]}
+    st = os.stat(path)  # also for a bad file: it is not scanned again until it changes
+    return {**_guarded(path, work), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def halo_s(settings, decoded: Path) -> float:
+    """How far a sample of a file depends on frames before and after it, s: a signal is
+    interpolated or held across at most the longest allowed gap of the messages align reads
+    (``max_gap_s``, or ``max_gap_periods`` of the message's own period, from this bus's
+    frames), the fuel rate is read ``fuel_lag_max_s`` × 2 (dead time + time constant) later,
+    acceleration and the steady-state window are centred (``accel_window_s``,
+    ``window_s``), and the fuel-lag fit's resampling reaches 1 s (align.FuelLag.inputs)."""
+    import polars as pl
+
+    from identification.align import CHANNELS, allowed_gap_s
+
+    a = settings.section("identification.align")
+    gap = a["max_gap_s"]
+    for msg in sorted({c[1] for c in CHANNELS} | {"VW"}):
+        f = decoded / f"{msg}.parquet"
+        if f.is_file():
+            t = pl.read_parquet(f, columns=["timestamp_s"])["timestamp_s"].to_numpy()
+            gap = max(gap, allowed_gap_s(t, a["max_gap_s"], a["max_gap_periods"]))
+    windows = (a["accel_window_s"] + settings.get("identification.points.window_s")) / 2
+    return gap + windows + 2 * a["fuel_lag_max_s"] + 1.0 + a["dt_s"]
+
+
+def prepare_file(member: dict, prev: dict | None, nxt: dict | None, out: str, config: str,
+                 key: str) -> dict:
+    """Phase 1 of a file: decode it (its tables into the dataset), decode the edges of its
+    time neighbours of the same vehicle (``prev``'s last and ``nxt``'s first
+    :func:`halo_s` seconds: the frames are continuous across a logger's rotation), and
+    write ``parts/<id>/extended`` (the file's decoded tables with those edges, what align
+    reads) and ``fuel_lag_inputs.parquet`` (align.FuelLag.inputs of the grid points the
+    file owns, [its first frame, the next file's first frame)). The fuel-signal delay is
+    then fitted once per vehicle (:func:`fit_vehicle_lag`)."""
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    out_p = Path(out)
+    path = member["path_abs"]
+    _mark_attempt(out_p, path)
+    return _guarded(path, lambda: _prepare(member, prev, nxt, out_p, config, key))
+
+
+def owned_span(member: dict, nxt: dict | None) -> list[float]:
+    """The times a file owns, s: from its first frame to the next file's first frame."""
+    return [member["start_ns"] / 1e9, math.inf if nxt is None else nxt["start_ns"] / 1e9]
+
+
+def _prepare(member: dict, prev, nxt, out: Path, config: str, key: str) -> dict:
+    from acquisition.settings import Settings
+    from identification.align import align
     from identification.run import STAGES, run_stage
 
-    sha = sha256_file(path)
-    fid = sha[:16]
+    fid = member["id"]
     part = out / "parts" / fid
-    done = part / "result.json"
+    done = part / "prepared.json"
     old = _read_json(done)
-    if old and old.get("settings_key") == settings_key:  # same content elsewhere, or a retry
+    if old and old.get("key") == key and (part / "extended").is_dir():
         return {**old, "reused": True}
-    vehicle = vehicle_of(read_metadata(path))
-    if vehicle is None:
-        raise InputError("no vehicle in the recording's metadata (busmap.recording vehicle)",
-                         path=path)
-    info = summarize(path)
-    if not info["frames"]:
-        raise InputError("no CAN frames" + (f" ({info['lost'].get(str(path))})"
-                                            if info["truncated"] else ""), path=path)
-    notes = []  # decode's own notes say what a cut-off file lost
-    date = utc_date(info["start_ns"])
+    path = Path(member["path_abs"])
+    settings = Settings.load(config)
     if part.exists():
         shutil.rmtree(part)
     (part / "logs").mkdir(parents=True)
     parser = _stage_parser()
     stages = {}
-    for name in FILE_STAGES:
-        entry = run_stage(parser, STAGES[name], path, part, config)
-        stages[name] = {k: entry[k] for k in ("status", "elapsed_s", "error") if k in entry}
-        if entry["status"] in ("error", "missing_output"):
-            break
-    decode = stages["decode"]
-    if decode["status"] != "ok":
-        raise InputError(f"not decodable: {decode.get('error', decode['status'])}", path=path)
+    entry = run_stage(parser, STAGES["decode"], path, part, config)
+    stages["decode"] = {k: entry[k] for k in ("status", "elapsed_s", "error") if k in entry}
+    if entry["status"] != "ok":
+        raise InputError(f"not decodable: {entry.get('error', entry['status'])}", path=path)
     summary = json.loads((part / "decoded" / "summary.json").read_text())
-    notes += summary.get("input", {}).get("notes", [])
-    keys = {"vehicle": partition_value(vehicle), "date": date}
+    halo = halo_s(settings, part / "decoded")
+    t0 = time.perf_counter()
+    edges = {}
+    # a neighbour further away than the halo contributes nothing (a new day, a long stop)
+    if prev is not None and prev["gap_s"] <= halo:
+        edges["before"] = _decode_edge(parser, prev, part, config, "before",
+                                       start_ns=member["start_ns"] - int(halo * 1e9))
+    if nxt is not None and nxt["gap_s"] <= halo:
+        edges["after"] = _decode_edge(parser, nxt, part, config, "after",
+                                      end_ns=nxt["start_ns"] + int(halo * 1e9))
+    stages["halo"] = {"status": "ok", "elapsed_s": round(time.perf_counter() - t0, 3),
+                      "frames": sum(edges.values())}
+    t0 = time.perf_counter()
+    _extend(part, [part / "halo" / e for e, n in edges.items() if n])
+    stages["extend"] = {"status": "ok", "elapsed_s": round(time.perf_counter() - t0, 3)}
+    own = owned_span(member, nxt)
+    cfg = settings.section("identification.align")
+    empty = {"delay_s": None, "dead_time_s": None, "time_constant_s": None, "method": None,
+             "correlation": None}
+    t0 = time.perf_counter()
+    try:
+        result = align(part / "extended", cfg, settings.section("identification.assumed"),
+                       fuel_lag=empty, own=tuple(own))
+        if result.fuel_lag_inputs is not None:
+            result.fuel_lag_inputs.write_parquet(part / "fuel_lag_inputs.parquet")
+        stages["align_inputs"] = {"status": "ok", "elapsed_s": round(time.perf_counter() - t0, 3)}
+    except BusmapError as exc:
+        stages["align_inputs"] = {"status": "not_identified", "error": str(exc)}
+    keys = {"vehicle": partition_value(member["vehicle"]), "date": member["date"]}
+    t0 = time.perf_counter()
     tables = _to_dataset(part, out / "dataset", keys, fid)
-    aligned = _read_json(part / "aligned.json")
-    ok = all(s["status"] in ("ok", "partial") for s in stages.values()) and len(stages) == 3
-    result = {"status": "ok" if ok else "partial", "id": fid, "sha256": sha,
-              "settings_key": settings_key,
-              "vehicle": vehicle, "date": date, "frames": int(summary["frames"]),
-              "start_ns": info["start_ns"], "end_ns": info["end_ns"], "stages": stages,
-              "notes": notes, "tables": tables, "part": f"parts/{fid}",
-              "rows": ((aligned or {}).get("counts") or {}).get("rows", 0),
-              "fuel_lag": ((aligned or {}).get("identified") or {}).get("fuel_lag")}
+    stages["dataset"] = {"status": "ok", "elapsed_s": round(time.perf_counter() - t0, 3)}
+    prepared = {"status": "prepared", "key": key, "id": fid, "halo_s": round(halo, 3),
+                "halo_frames": edges, "own_s": own, "frames": int(summary["frames"]),
+                "stages": stages, "tables": tables, "part": f"parts/{fid}",
+                "notes": summary.get("input", {}).get("notes", []),
+                "fuel_lag_inputs": (part / "fuel_lag_inputs.parquet").is_file()}
+    _write_json_atomic(done, prepared)
+    return prepared
+
+
+def _decode_edge(parser, neighbour: dict, part: Path, config: str, name: str, **span) -> int:
+    """Decode a time range of a neighbouring file into ``part/halo/<name>``; its frames."""
+    from acquisition.formats import write_frames
+    from acquisition.mcap_format import iter_batches, read_metadata
+    from identification.run import STAGES, run_stage
+
+    folder = part / "halo"
+    folder.mkdir(exist_ok=True)
+    rec = folder / f"{name}.mcap"
+    src = neighbour["path_abs"]
+    batches = list(iter_batches(src, **span))
+    frames = sum(len(b) for b in batches)
+    if not frames:
+        return 0
+    write_frames(rec, iter(batches), metadata=read_metadata(src).get("busmap.recording"))
+    (folder / name / "logs").mkdir(parents=True)
+    entry = run_stage(parser, STAGES["decode"], rec, folder / name, config)
+    rec.unlink()
+    if entry["status"] != "ok":
+        raise InputError(f"edge of the neighbouring file not decodable: "
+                         f"{entry.get('error', entry['status'])}", path=src)
+    shutil.move(folder / name / "decoded", folder / f"{name}.tmp")
+    shutil.rmtree(folder / name)
+    os.replace(folder / f"{name}.tmp", folder / name)
+    return frames
+
+
+def _extend(part: Path, edges: list[Path]) -> None:
+    """``part/extended``: every decoded table of the file with its neighbours' edges, in
+    time order (what align reads)."""
+    import polars as pl
+
+    ext = part / "extended"
+    ext.mkdir()
+    for f in sorted((part / "decoded").glob("*.parquet")):
+        pieces = [pl.read_parquet(f)] + [pl.read_parquet(e / f.name) for e in edges
+                                        if (e / f.name).is_file()]
+        table = pl.concat(pieces, how="vertical_relaxed") if len(pieces) > 1 else pieces[0]
+        if "timestamp_s" in table.columns and len(pieces) > 1:
+            table = table.sort("timestamp_s", maintain_order=True)
+        table.write_parquet(ext / f.name)
+
+
+def fit_vehicle_lag(vehicle: str, members: list[dict], out: str, config: str) -> dict:
+    """The fuel-signal delay of a vehicle: align.FuelLag fitted once to the concatenated
+    fuel-lag inputs of all its files (what busmap run fits on the concatenation of the
+    files). Reads ~2 MB per recorded hour of parts; returns the aligned.json fuel_lag."""
+    import polars as pl
+
+    from acquisition.settings import Settings
+    from identification.align import FuelLag
+
+    cfg = Settings.load(config).section("identification.align")
+    files = [Path(out) / m["part"] / "fuel_lag_inputs.parquet" for m in members]
+    files = [f for f in files if f.is_file()]
+    lag = FuelLag(cfg["fuel_lag_step_s"], cfg["fuel_lag_max_s"], cfg["fuel_lag_tau_step_s"])
+    if files:
+        lag.fit_inputs(pl.concat([pl.read_parquet(f) for f in files]))
+    doc = lag.summary()
+    if doc["delay_s"] is not None:
+        doc["method"] += f"; one fit over the {len(files)} files of the vehicle"
+    return {"vehicle": vehicle, "fuel_lag": doc, "files": len(files)}
+
+
+def finish_file(member: dict, fuel_lag: dict, out: str, config: str, key: str) -> dict:
+    """Phase 2 of a file: align its extended tables with the vehicle's fuel-signal delay,
+    count the steady points of the samples it owns (labelled with its neighbours' edges
+    around them, as in the whole), and move its owned aligned rows into the dataset."""
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    return _guarded(member["path_abs"], lambda: _finish(member, fuel_lag, Path(out), config, key))
+
+
+def _finish(member: dict, fuel_lag: dict, out: Path, config: str, key: str) -> dict:
+    import polars as pl
+
+    from acquisition.settings import Settings
+    from identification.align import align
+    from identification.align_cli import stage_json, write_json
+    from identification.points import stage_settings
+    from identification.points_cli import points_stage
+
+    part = out / member["part"]
+    done = part / "result.json"
+    old = _read_json(done)
+    if old and old.get("settings_key") == key:
+        return {**old, "reused": True}
+    settings = Settings.load(config)
+    own = tuple(member["own_s"])
+    stages = dict(member["stages"])
+    cfg = settings.section("identification.align")
+    t0 = time.perf_counter()
+    try:
+        result = align(part / "extended", cfg, settings.section("identification.assumed"),
+                       fuel_lag=fuel_lag)
+    except BusmapError as exc:
+        stages["align"] = {"status": "not_identified", "error": str(exc)}
+        return _file_result(member, stages, key, 0, done)
+    table = result.table.filter((pl.col("time_s") >= own[0]) & (pl.col("time_s") < own[1]))
+    report = result.report
+    report["counts"] = {**report["counts"], "rows": table.height, "rows_with_edges":
+                        result.table.height}
+    report["identified"]["owned_s"] = list(own)
+    keys = f"vehicle={partition_value(member['vehicle'])}/date={member['date']}"
+    dest = out / "dataset" / "aligned" / keys / f"{member['id']}.parquet"
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    table.write_parquet(dest)
+    write_json(stage_json("align", [f"{member['part']}/extended"], cfg, report),
+               part / "aligned.json")
+    stages["align"] = {"status": report["status"], "elapsed_s": round(time.perf_counter() - t0, 3)}
+    t0 = time.perf_counter()
+    try:  # the points stage's own writer, counting the owned samples (busmap points --own)
+        doc = points_stage(result.table, part / "points", stage_settings(settings),
+                           [os.path.relpath(dest, part / "points")], own=own, dt_s=cfg["dt_s"],
+                           missing_messages=report["identified"].get("missing_messages"),
+                           started=t0)
+        stages["points"] = {"status": doc["status"], "elapsed_s": doc["elapsed_s"]}
+    except BusmapError as exc:
+        stages["points"] = {"status": "not_identified", "error": str(exc)}
+    return _file_result(member, stages, key, table.height, done)
+
+
+def _file_result(member: dict, stages: dict, key: str, rows: int, done: Path) -> dict:
+    ok = all(s["status"] in ("ok", "partial") for s in stages.values())
+    result = {k: member.get(k) for k in ("id", "sha256", "vehicle", "date", "frames", "start_ns",
+                                         "end_ns", "tables", "part", "notes", "own_s", "halo_s")}
+    result.update(status="ok" if ok else "partial", settings_key=key, stages=stages, rows=rows,
+                  fuel_lag=None)
+    aligned = _read_json(done.parent / "aligned.json")
+    if aligned:
+        result["fuel_lag"] = aligned["identified"]["fuel_lag"]
     if not ok:
         bad = [f"{n}: {s.get('error', s['status'])}" for n, s in stages.items()
                if s["status"] not in ("ok", "partial")]
-        result["reason"] = f"{path}: " + "; ".join(bad)
-    tmp = done.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=1) + "\n")
-    os.replace(tmp, done)  # the part exists whole or not at all
+        result["reason"] = f"{member['path_abs']}: " + "; ".join(bad)
+    _write_json_atomic(done, result)
     return result
 
 
+def _write_json_atomic(path: Path, doc: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    os.replace(tmp, path)  # the part exists whole or not at all
+
+
 def _to_dataset(part: Path, dataset: Path, keys: dict, fid: str) -> list[str]:
-    """Move the decoded tables and the aligned table into the hive dataset."""
+    """Move the decoded tables into the hive dataset."""
     hive = f"vehicle={keys['vehicle']}/date={keys['date']}"
     moved = []
-    sources = sorted((part / "decoded").glob("*.parquet"))
-    if (part / "aligned.parquet").is_file():
-        sources.append(part / "aligned.parquet")
-    for src in sources:
+    for src in sorted((part / "decoded").glob("*.parquet")):
         dest = dataset / src.stem / hive / f"{fid}.parquet"
         dest.parent.mkdir(parents=True, exist_ok=True)
         os.replace(src, dest)
@@ -247,10 +464,11 @@ def select_aligned(members: list[dict], max_rows: int) -> list[dict]:
     return chosen
 
 
-def merge_aligned_docs(docs: list[dict], inputs: list[str]) -> dict:
+def merge_aligned_docs(docs: list[dict], inputs: list[str], same_lag: bool = False) -> dict:
     """One aligned.json for a group from its files': the identification of the file with
-    the most rows (sources, reference torque, EC1), counts summed, the fuel-signal delay
-    the sample-weighted mean of the files' FOPDT fits (align.FuelLag), per file listed."""
+    the most rows (sources, reference torque, EC1), counts summed; the fuel-signal delay
+    of a vehicle (``same_lag``) the one fit over all its files that they were aligned
+    with, of a series the sample-weighted mean of its files' (align.FuelLag)."""
     docs = [d for d in docs if d]
     if not docs:
         return {}
@@ -258,7 +476,9 @@ def merge_aligned_docs(docs: list[dict], inputs: list[str]) -> dict:
     ident = json.loads(json.dumps(base["identified"]))
     lags = [d["identified"]["fuel_lag"] for d in docs
             if (d["identified"].get("fuel_lag") or {}).get("delay_s") is not None]
-    if lags:
+    if lags and same_lag:
+        ident["fuel_lag"] = lags[0]
+    elif lags:
         w = [max(lag.get("samples") or 1, 1) for lag in lags]
         mean = {k: round(sum(wi * lag[k] for wi, lag in zip(w, lags)) / sum(w), 4)
                 for k in ("delay_s", "dead_time_s", "time_constant_s", "correlation")}
@@ -344,8 +564,8 @@ def group_signature(members: list[dict], config: str) -> str:
     settings = Settings.load(config)
     stages = group_stages(settings)
     h = hashlib.sha256()
-    for fid in sorted(m["id"] for m in members):
-        h.update(fid.encode())
+    for key in sorted(f"{m['id']}:{m.get('settings_key')}" for m in members):
+        h.update(key.encode())
     h.update(settings_hash(settings, ["points", *stages]).encode())
     return h.hexdigest()[:16]
 
@@ -371,8 +591,10 @@ def process_group(kind: str, name: str, members: list[dict], out: str, config: s
         shutil.rmtree(folder)
     (folder / "logs").mkdir(parents=True)
     binned = [m for m in members if (out_p / m["part"] / "points" / "points.json").is_file()]
-    chosen = select_aligned(members, max_rows)
-    log = _group_inputs(out_p, folder, members, binned, chosen)
+    # a vehicle reads all its samples, as busmap run on its files does; a series a share
+    chosen = (sorted((m for m in members if m.get("rows")), key=lambda m: m["start_ns"])
+              if kind == "vehicle" else select_aligned(members, max_rows))
+    log = _group_inputs(out_p, folder, members, binned, chosen, settings, kind)
     from identification.run import STAGES, Stage, _write_log, run_stage
 
     parser = _stage_parser()
@@ -408,10 +630,14 @@ def process_group(kind: str, name: str, members: list[dict], out: str, config: s
     return result
 
 
-def _group_inputs(out: Path, folder: Path, members, binned, chosen) -> dict:
+def _group_inputs(out: Path, folder: Path, members, binned, chosen, settings, kind) -> dict:
     """decoded/summary.json, aligned.parquet and aligned.json of the group; the run log
-    with the map step's stages summed over its files."""
+    with the map step's stages summed over its files. The aligned rows are the files'
+    owned rows in time order, their map and friction torques made again from the friction
+    curve of all of them (align.with_friction_curve), as align makes them on the whole."""
     import polars as pl
+
+    from identification.align import with_friction_curve
 
     inputs = [m["path"] for m in members]
     summaries = [_read_json(out / m["part"] / "decoded" / "summary.json") or {} for m in members]
@@ -420,12 +646,17 @@ def _group_inputs(out: Path, folder: Path, members, binned, chosen) -> dict:
         json.dumps(merge_decode_summaries(summaries, inputs), indent=1) + "\n")
     files = [aligned_file(out, m) for m in chosen]
     if files:
-        (pl.concat([pl.scan_parquet(f) for f in files], how="vertical_relaxed")
-         .sort("time_s").sink_parquet(folder / "aligned.parquet"))
+        table = pl.concat([pl.read_parquet(f) for f in files], how="vertical_relaxed")
+        if kind == "vehicle":  # a series' buses overlap in time: each bus's rows together
+            table = table.sort("time_s", maintain_order=True)
+        table, friction = with_friction_curve(
+            table, settings.section("identification.align.friction"))
+        table.write_parquet(folder / "aligned.parquet")
         rel = [os.path.relpath(f, folder) for f in files]
         docs = [_read_json(out / m["part"] / "aligned.json") for m in members if m.get("rows")]
-        doc = merge_aligned_docs(docs, rel)
+        doc = merge_aligned_docs(docs, rel, same_lag=kind == "vehicle")
         if doc:
+            doc["identified"]["friction"] = friction
             (folder / "aligned.json").write_text(json.dumps(doc, indent=1) + "\n")
     log = {"recording": f"{len(members)} files (busmap fleet)", "dem": None, "config": None,
            "files": inputs, "stages": []}
@@ -489,25 +720,6 @@ def load_manifest(out: Path) -> dict:
     return doc
 
 
-def plan(files: list[Path], root: Path, manifest: dict, out: Path,
-         file_settings: str) -> tuple[list, dict]:
-    """Which files must be (re)processed and which results can be reused: unchanged size
-    and mtime, the map step's settings unchanged, and a part on disk."""
-    todo, reuse = [], {}
-    for f in files:
-        rel = str(f.relative_to(root))
-        old = manifest["files"].get(rel)
-        st = f.stat()
-        if (old and old.get("size") == st.st_size and old.get("mtime_ns") == st.st_mtime_ns
-                and manifest.get("file_settings") == file_settings
-                and (old.get("status") == "failed"
-                     or (out / old.get("part", "-") / "result.json").is_file())):
-            reuse[rel] = old
-        else:
-            todo.append(f)
-    return todo, reuse
-
-
 def _drop_removed(out: Path, old: dict, new: dict) -> list[str]:
     """Files gone from DIR since the last run: their parts and dataset files are removed,
     so that the dataset holds exactly the manifest's files."""
@@ -523,11 +735,84 @@ def _drop_removed(out: Path, old: dict, new: dict) -> list[str]:
     return gone
 
 
-def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bool = True,
-              progress=print) -> dict:
-    """Process every recording under ``root`` on the Dask ``client`` into ``out``."""
+def _still_prepared(old: dict | None, neighbours: dict, file_settings: str) -> bool:
+    """A file's phase 1 can be kept: same map-step settings, a part on disk, and on each
+    side the neighbour whose edge it read unchanged — or, where it read none, no neighbour
+    now within its halo."""
+    prep = (old or {}).get("prepared")
+    if not prep or prep.get("file_settings") != file_settings:
+        return False
+    for side, nb in neighbours.items():
+        edge = prep["edges"].get(side) or {"sha": None, "frames": 0}
+        if edge["frames"]:
+            if nb is None or nb["sha256"] != edge["sha"]:
+                return False
+        elif nb is not None and nb["gap_s"] <= prep["halo_s"]:
+            return False
+    return True
+
+
+def _key(*parts) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _chains(members: list[dict]) -> dict[str, dict]:
+    """Per file of one vehicle (time order) its neighbours before and after, with the
+    silence between them (``gap_s``)."""
+    order = sorted(members, key=lambda m: (m["start_ns"], m["id"]))
+    out = {}
+    for i, m in enumerate(order):
+        prev = order[i - 1] if i else None
+        nxt = order[i + 1] if i + 1 < len(order) else None
+        out[m["rel"]] = {
+            "before": None if prev is None else {**prev, "gap_s": (m["start_ns"] - prev["end_ns"]) / 1e9},
+            "after": None if nxt is None else {**nxt, "gap_s": (nxt["start_ns"] - m["end_ns"]) / 1e9}}
+    return out
+
+
+def _count_wire(wire: dict, label: str, args, results) -> None:
+    """What crosses the network for tasks of ``label``: their pickled arguments (client →
+    scheduler → worker) and results (worker → client), bytes; Dask's own messages apart."""
+    import pickle
+
+    w = wire.setdefault(label, {"tasks": 0, "args_bytes": 0, "result_bytes": 0})
+    w["tasks"] += len(results)
+    w["args_bytes"] += sum(len(pickle.dumps(a)) for a in args)
+    w["result_bytes"] += sum(len(pickle.dumps(r)) for r in results)
+
+
+def _map(client, fn, items, progress, label, out: Path, cfg, wire: dict, **kw) -> list:
+    """``fn`` over ``items`` (tuples of positional arguments) as Dask tasks; progress lines
+    '<label> k/n frames/s'; results in the order of ``items``."""
     from distributed import as_completed
 
+    if not items:
+        return []
+    started = time.perf_counter()
+    futures = [client.submit(fn, *args, **kw, retries=int(cfg["retries"]), pure=False,
+                             key=f"busmap-{label}-{_key(args[0].get('rel'), i)}-{time.time_ns()}")
+               for i, args in enumerate(items)]
+    index = {fut.key: i for i, fut in enumerate(futures)}
+    results = [None] * len(items)
+    frames = 0
+    for k, fut in enumerate(as_completed(futures), start=1):
+        i = index[fut.key]
+        res = fut.result()
+        results[i] = res
+        frames += res.get("frames", 0) if not res.get("reused") else 0
+        rate = frames / max(time.perf_counter() - started, 1e-9)
+        rel = items[i][0].get("rel")
+        progress(f"fleet: {label} {k}/{len(items)}  {rate:,.0f} frames/s  {rel}: "
+                 f"{res['status']}" + (f" ({res.get('reason')})" if res.get("reason") else ""))
+    _count_wire(wire, label, items, results)
+    return results
+
+
+def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bool = True,
+              progress=print) -> dict:
+    """Process every recording under ``root`` on the Dask ``client`` into ``out``: scan,
+    phase 1 per file (decode with the neighbours' edges, fuel-lag inputs), one fuel-lag fit
+    per vehicle, phase 2 per file (align with it, points), then the groups."""
     started = time.perf_counter()
     root, out = Path(root), Path(out)
     cfg = settings.section("fleet")
@@ -539,66 +824,147 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
     manifest = load_manifest(out)
     file_settings = settings_hash(settings, FILE_STAGES)
     group_stages(settings)  # a bad skip_stages fails before any work
-    todo, reused = plan(files, root, manifest, out, file_settings)
-    for f in todo:  # attempts of this run only
-        shutil.rmtree(out / "attempts" / path_key(f), ignore_errors=True)
     dashboard = getattr(client, "dashboard_link", None)
     workers = len(client.scheduler_info().get("workers", {}))
-    progress(f"fleet: {len(files)} files, {len(todo)} to process, {len(reused)} unchanged; "
-             f"{workers} workers; dashboard {dashboard}")
-    results = {str(f.relative_to(root)): None for f in files}
-    results.update(reused)
-    frames = 0
     t_map = time.perf_counter()
-    futures = client.map(process_file, [str(f.resolve()) for f in todo], out=str(out.resolve()),
-                         config=config, settings_key=file_settings,
-                         retries=int(cfg["retries"]), pure=False,
-                         key=[f"busmap-file-{path_key(f)}-{time.time_ns()}" for f in todo])
-    index = {fut.key: f for fut, f in zip(futures, todo)}
-    for k, fut in enumerate(as_completed(futures), start=1):
-        f = index[fut.key]
-        res = fut.result()
-        res["attempts"] = attempts(out, f.resolve())
-        results[str(f.relative_to(root))] = res
-        frames += res.get("frames", 0) if not res.get("reused") else 0
-        rate = frames / max(time.perf_counter() - t_map, 1e-9)
-        progress(f"fleet: files {k}/{len(todo)}  {rate:,.0f} frames/s  {f.name}: "
-                 f"{res['status']}" + (f" ({res.get('reason')})" if res.get("reason") else ""))
-    map_s = time.perf_counter() - t_map
-    manifest = {"version": VERSION, "root": str(root), "file_settings": file_settings, "files": {
-        rel: {k: r.get(k) for k in ("path", "size", "mtime_ns", "sha256", "id", "vehicle", "date",
-                                    "status", "reason", "part", "frames", "rows", "start_ns",
-                                    "stages", "notes")}
-        for rel, r in results.items()}}
-    for rel, r in manifest["files"].items():
-        r["path"] = rel
-    removed = _drop_removed(out, load_manifest(out), manifest)
-    tmp = out / (MANIFEST + ".tmp")
-    tmp.write_text(json.dumps(manifest, indent=1) + "\n")
-    os.replace(tmp, out / MANIFEST)
+    wire: dict = {}
 
-    good = {rel: r for rel, r in manifest["files"].items() if r["status"] != "failed"}
+    # scan: size, mtime, sha, vehicle, time span (kept for files whose size and mtime hold)
+    entries, to_scan = {}, []
+    for f in files:
+        rel = str(f.relative_to(root))
+        old = manifest["files"].get(rel)
+        st = f.stat()
+        if old and old.get("size") == st.st_size and old.get("mtime_ns") == st.st_mtime_ns \
+                and (old.get("sha256") or old.get("status") == "failed"):
+            entries[rel] = dict(old)
+        else:
+            to_scan.append(f)
+    scans = client.gather(client.map(scan_file, [str(f.resolve()) for f in to_scan],
+                                     pure=False, retries=int(cfg["retries"]))) if to_scan else []
+    _count_wire(wire, "scan", [(str(f.resolve()),) for f in to_scan], scans)
+    for f, res in zip(to_scan, scans):
+        entries[str(f.relative_to(root))] = res
+    for rel, r in entries.items():
+        r["rel"], r["path"], r["path_abs"] = rel, rel, str((root / rel).resolve())
+
     by_id, duplicates = {}, []
-    for rel, r in good.items():
+    for rel, r in sorted(entries.items()):
+        if r["status"] == "failed":
+            continue
         if r["id"] in by_id:
-            duplicates.append({"file": rel, "same_as": by_id[r["id"]]["path"]})
+            duplicates.append({"file": rel, "same_as": by_id[r["id"]]["rel"]})
         else:
             by_id[r["id"]] = r
-    mapping, series_file = read_series(root, out, cfg["series_file"])
     vehicles: dict[str, list] = {}
     for r in by_id.values():
         vehicles.setdefault(r["vehicle"], []).append(r)
+    chains = {}
+    for members in vehicles.values():
+        chains.update(_chains(members))
+
+    # phase 1: decode with the neighbours' edges (only files new or whose neighbours changed)
+    todo = [r for r in by_id.values()
+            if not _still_prepared(manifest["files"].get(r["rel"]), chains[r["rel"]], file_settings)]
+    new_files = [r for r in todo if r["rel"] in {str(f.relative_to(root)) for f in to_scan}]
+    for r in todo:  # attempts of this run only
+        shutil.rmtree(out / "attempts" / path_key(r["path_abs"]), ignore_errors=True)
+    progress(f"fleet: {len(files)} files, {len(todo)} to decode ({len(new_files)} new or "
+             f"changed, {len(todo) - len(new_files)} for a new neighbour), "
+             f"{len(files) - len(to_scan)} unchanged; {workers} workers; dashboard {dashboard}")
+    items = []
+    for r in todo:
+        nb = chains[r["rel"]]
+        key = _key(file_settings, r["sha256"], *[(nb[s] or {}).get("sha256") for s in nb])
+        items.append((r, nb["before"], nb["after"], str(out.resolve()), config, key))
+    for (r, *_), res in zip(items, _map(client, prepare_file, items, progress, "files", out, cfg, wire)):
+        res["attempts"] = attempts(out, r["path_abs"])
+        if res["status"] == "failed":
+            r.update(status="failed", reason=res.get("reason"), stages=res.get("stages"))
+            continue
+        nb = chains[r["rel"]]
+        r["prepared"] = {"key": res["key"], "file_settings": file_settings,
+                         "halo_s": res["halo_s"], "own_s": res["own_s"],
+                         "edges": {s: {"sha": (nb[s] or {}).get("sha256"),
+                                       "frames": res["halo_frames"].get(s, 0)} for s in nb}}
+        r.update(part=res["part"], frames=res["frames"], notes=res["notes"], tables=res["tables"],
+                 stages=res["stages"], attempts=res["attempts"], worker=res.get("worker"),
+                 status="prepared")
+    for r in by_id.values():
+        if r["status"] != "failed" and "prepared" in r:
+            r.update({k: r["prepared"][k] for k in ("own_s", "halo_s")})
+
+    # one fuel-signal delay per vehicle, fitted to all its files' inputs
+    lags_old = manifest.get("vehicles", {})
+    lags, fits = {}, []
+    for v, members in sorted(vehicles.items()):
+        ready = [m for m in members if m["status"] != "failed"]
+        vkey = _key(sorted(m["prepared"]["key"] for m in ready))
+        if (lags_old.get(v) or {}).get("key") == vkey:
+            lags[v] = lags_old[v]
+        else:
+            fits.append((v, ready, vkey))
+    futs = [client.submit(fit_vehicle_lag, v, ready, str(out.resolve()), config, pure=False,
+                          retries=int(cfg["retries"])) for v, ready, _ in fits]
+    lag_results = client.gather(futs)
+    _count_wire(wire, "fuel_lag", [(v, ready) for v, ready, _ in fits], lag_results)
+    for (v, _, vkey), res in zip(fits, lag_results):
+        lags[v] = {"key": vkey, "fuel_lag": res["fuel_lag"], "files": res["files"]}
+        lag = res["fuel_lag"]["delay_s"]
+        progress(f"fleet: fuel-signal delay of {v}: "
+                 + (f"{lag:.4f} s over {res['files']} files" if lag is not None else "none")
+                 + " (its files' points are made again with it)")
+
+    # phase 2: align with the vehicle's delay, points of the owned samples
+    items = []
+    for v, members in sorted(vehicles.items()):
+        for m in members:
+            if m["status"] == "failed":
+                continue
+            key = _key(m["prepared"]["key"], lags[v]["fuel_lag"],
+                       settings_hash(settings, ["points"]))
+            old = manifest["files"].get(m["rel"]) or {}
+            if (old.get("settings_key") == key and old.get("status") in ("ok", "partial")
+                    and (out / m["part"] / "result.json").is_file()):
+                m.update(settings_key=key, status=old["status"], rows=old.get("rows", 0),
+                         reason=old.get("reason"), stages=old.get("stages"))
+            else:
+                items.append((m, lags[v]["fuel_lag"], str(out.resolve()), config, key))
+    frames = sum(m.get("frames", 0) for m in todo if m["status"] != "failed")
+    for (m, *_), res in zip(items, _map(client, finish_file, items, progress, "points", out, cfg, wire)):
+        m.update(status=res["status"], reason=res.get("reason"), rows=res.get("rows", 0),
+                 stages=res.get("stages", m.get("stages")), settings_key=res.get("settings_key"))
+    map_s = time.perf_counter() - t_map
+    keep = ("path", "size", "mtime_ns", "sha256", "id", "vehicle", "date", "status", "reason",
+            "part", "frames", "rows", "start_ns", "end_ns", "stages", "notes", "prepared",
+            "settings_key", "own_s", "halo_s", "tables")
+    for rel, r in entries.items():  # a duplicate has its original's outcome
+        if r["status"] != "failed" and by_id[r["id"]] is not r:
+            r.update({k: by_id[r["id"]].get(k) for k in keep if k not in ("path", "size", "mtime_ns")})
+    new_manifest = {"version": VERSION, "root": str(root), "file_settings": file_settings,
+                    "files": {rel: {**{k: r.get(k) for k in keep}, "path": rel}
+                              for rel, r in entries.items()},
+                    "vehicles": lags}
+    removed = _drop_removed(out, manifest, new_manifest)
+    _write_json_atomic(out / MANIFEST, new_manifest)
+
+    mapping, series_file = read_series(root, out, cfg["series_file"])
+    good = {v: [m for m in ms if m["status"] != "failed"] for v, ms in vehicles.items()}
+    good = {v: ms for v, ms in good.items() if ms}
     series: dict[str, list] = {}
-    for v, members in vehicles.items():
+    for v, members in good.items():
         if v in mapping:
             series.setdefault(mapping[v], []).extend(members)
     group_results = []
     t_reduce = time.perf_counter()
     if groups:
-        jobs = [("vehicle", v, m) for v, m in sorted(vehicles.items())]
+        from distributed import as_completed
+
+        jobs = [("vehicle", v, m) for v, m in sorted(good.items())]
         jobs += [("series", s, m) for s, m in sorted(series.items())]
-        gfut = [client.submit(process_group, kind, name, members, str(out.resolve()), config,
-                              retries=int(cfg["retries"]), pure=False)
+        strip = lambda ms: [{k: m.get(k) for k in keep} for m in ms]
+        gfut = [client.submit(process_group, kind, name, strip(members), str(out.resolve()),
+                              config, retries=int(cfg["retries"]), pure=False)
                 for kind, name, members in jobs]
         for k, fut in enumerate(as_completed(gfut), start=1):
             g = fut.result()
@@ -608,32 +974,41 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
                      + ("unchanged" if g.get("reused") else
                         f"{g['files']} files, {g['elapsed_s']:.1f} s")
                      + (f"  not ok: {bad}" if bad else ""))
-    processed = [results[str(f.relative_to(root))] for f in todo]
+        _count_wire(wire, "groups", [(kind, name, strip(ms)) for kind, name, ms in jobs],
+                    group_results)
+    results = new_manifest["files"]
+    touched = {r["rel"] for r in todo} | {str(f.relative_to(root)) for f in to_scan}
+    processed = [r for r in entries.values() if r["rel"] in touched]
     report = {
         "version": VERSION, "root": str(root), "dashboard": dashboard, "workers": workers,
-        "files": {"total": len(files), "processed": len(todo), "unchanged": len(reused),
+        "files": {"total": len(files), "processed": len(processed),
+                  "unchanged": len(files) - len(processed),
                   "ok": sum(r["status"] == "ok" for r in results.values()),
                   "partial": sum(r["status"] == "partial" for r in results.values()),
                   "failed": sum(r["status"] == "failed" for r in results.values())},
+        "steps": {"scanned": len(to_scan), "decoded": len(todo),
+                  "decoded_for_a_new_neighbour": len(todo) - len(new_files),
+                  "points_made": len(items)},
         "failed": [{"file": rel, "reason": r.get("reason")} for rel, r in results.items()
                    if r["status"] == "failed"],
         "partial": [{"file": rel, "reason": r.get("reason")} for rel, r in results.items()
                     if r["status"] == "partial"],
         "notes": [{"file": rel, "note": n} for rel, r in results.items()
                   for n in r.get("notes") or []],
-        "retried": [{"file": str(Path(r["path"]).relative_to(root.resolve()))
-                     if Path(r["path"]).is_absolute() else r["path"],
-                     "attempts": r["attempts"], "worker": r.get("worker")}
-                    for r in processed if r.get("attempts", 1) > 1],
+        "retried": [{"file": r["rel"], "attempts": r["attempts"], "worker": r.get("worker")}
+                    for r in todo if r.get("attempts", 1) > 1],
         "duplicates": duplicates, "removed": removed,
         "vehicles": {v: len(m) for v, m in sorted(vehicles.items())},
+        "fuel_lag": {v: lags[v]["fuel_lag"]["delay_s"] for v in sorted(lags)},
+        "fuel_lag_refitted": [v for v, _, _ in fits],
         "series": {s: sorted({m["vehicle"] for m in ms}) for s, ms in sorted(series.items())},
         "series_file": series_file,
         "vehicles_without_series": sorted(set(vehicles) - set(mapping)),
         "groups": sorted(group_results, key=lambda g: (g["kind"], g["name"])),
         "throughput": {"frames": frames, "map_s": round(map_s, 3),
                        "frames_per_s": round(frames / map_s, 1) if todo and map_s > 0 else None,
-                       "reduce_s": round(time.perf_counter() - t_reduce, 3)},
+                       "reduce_s": round(time.perf_counter() - t_reduce, 3),
+                       "task_bytes": wire},
         "elapsed_s": round(time.perf_counter() - started, 3),
     }
     (out / REPORT).write_text(json.dumps(report, indent=1) + "\n")

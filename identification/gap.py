@@ -177,6 +177,7 @@ def build_drive(out: Path, cfg: dict, settings, dem: Path | None = None) -> Driv
         channels["parasitic_power_w"] = par * channels["engine_speed_rpm"] * RAD_S_PER_RPM
     if road_grade is not None:
         channels["altitude_m"] = road_grade  # not-available samples stay NaN
+    channels.update(recorded_gears(df, cfg, notes))
     cycle = Cycle(t, speed, grade, speed < STOP_SPEED_M_PER_S, out.name, channels=channels)
     if cfg["speed_smoothing_s"]:
         cycle = smooth_speed(cycle, cfg["speed_smoothing_s"])
@@ -189,6 +190,32 @@ def build_drive(out: Path, cfg: dict, settings, dem: Path | None = None) -> Driv
         signals["gear"] = gear
     tau = float(((ident or {}).get("fuel_lag") or {}).get("time_constant_s") or 0.0)
     return Drive(cycle, t, fuel, signals, source, tau, notes)
+
+
+def _held(df: pl.DataFrame, column: str) -> np.ndarray:
+    """A state column (gear, lockup) as float, held across nulls (first value backwards)."""
+    s = df[column].cast(pl.Float64).fill_nan(None)
+    return s.fill_null(strategy="forward").fill_null(strategy="backward").to_numpy()
+
+
+def recorded_gears(df: pl.DataFrame, cfg: dict, notes: list) -> dict:
+    """The gear (ETC2 SPN 523) and lockup state (ETC1 SPN 573) the bus drove in, as the
+    cycle channels :mod:`simulation.vehicle`'s backward mode drives in (``[gap]
+    recorded_gears``): the recording states them, so the re-simulation does not guess them
+    with the identified shift schedule (whose errors would show as fuel residual); {} when
+    the recording lacks either."""
+    from simulation.vehicle import RECORDED_GEAR_CHANNEL, RECORDED_LOCKUP_CHANNEL
+
+    if not cfg["recorded_gears"]:
+        return {}
+    have = [c for c in ("current_gear", "lockup_engaged")
+            if valid_share(df, c) >= cfg["min_valid_share"]]
+    if len(have) < 2:
+        notes.append("no recorded gear (ETC2 SPN 523) and lockup (ETC1 SPN 573): the shift "
+                     "schedule of bus.toml chooses the gears")
+        return {}
+    return {RECORDED_GEAR_CHANNEL: _held(df, "current_gear"),
+            RECORDED_LOCKUP_CHANNEL: _held(df, "lockup_engaged")}
 
 
 # ---- simulate and compare -------------------------------------------------------------------
@@ -214,11 +241,50 @@ def sensor_view(x: np.ndarray, drive: Drive, dt_s: float) -> np.ndarray:
     return np.r_[y[shift:], np.full(shift, y[-1])] if shift else y
 
 
+#: road_force parameters that make an effect a mass (per stop-to-stop segment) and nothing else.
+MASS_ONLY_KEYS = frozenset({"efficiency", "segment_start_s", "segment_mass_kg", "grade_channel",
+                            "rolling_f", "rotating_mass_factor", "speed_channel",
+                            "acceleration_channel", "time_channel"})
+
+
+def is_mass_effect(effect) -> bool:
+    """A ``road_force`` effect that is only an extra mass per segment (gap_effects'
+    vehicle_mass / passenger_mass)."""
+    return (effect.form == "road_force" and bool(len(effect.parameters.get("segment_mass_kg", ())))
+            and set(effect.parameters) <= MASS_ONLY_KEYS)
+
+
+def with_mass_in_the_vehicle(bus, cycle):
+    """The bus and cycle to simulate, a mass effect moved into the vehicle: its Δm(t) per
+    segment as the cycle's passenger-mass channel (:data:`simulation.vehicle.
+    PASSENGER_MASS_CHANNEL`, added to the bus's mass in the road load), so that the
+    converter and the wheel force see the heavier bus (all of m(1+e)a + m g (f cos θ + sin θ)
+    Newton's second law along the road, Gillespie 1992 ch. 4) rather than a crank load."""
+    from dataclasses import replace
+
+    from simulation.vehicle import PASSENGER_MASS_CHANNEL
+
+    masses = [e for e in bus.effects if is_mass_effect(e)]
+    if not masses:
+        return bus, cycle
+    t = cycle.time_s
+    extra = np.nan_to_num(np.asarray(cycle.channels.get(PASSENGER_MASS_CHANNEL,
+                                                        np.zeros(t.size)), float))
+    for e in masses:
+        starts = np.asarray(e.parameters["segment_start_s"], float)
+        dm = np.asarray(e.parameters["segment_mass_kg"], float)
+        extra = extra + dm[np.clip(np.searchsorted(starts, t, side="right") - 1, 0, dm.size - 1)]
+    cycle = replace(cycle, channels={**cycle.channels, PASSENGER_MASS_CHANNEL: extra})
+    return bus.replace(effects=tuple(e for e in bus.effects if not is_mass_effect(e))), cycle
+
+
 def simulate_drive(bus, drive: Drive, dt_s: float) -> pl.DataFrame:
-    """Backward simulation of the recorded trace, on the drive's grid."""
+    """Backward simulation of the recorded trace, on the drive's grid (a mass effect in the
+    vehicle: :func:`with_mass_in_the_vehicle`)."""
     from simulation.vehicle import simulate
 
-    sim, _ = simulate(bus, drive.cycle, mode="backward", dt_s=dt_s)
+    bus, cycle = with_mass_in_the_vehicle(bus, drive.cycle)
+    sim, _ = simulate(bus, cycle, mode="backward", dt_s=dt_s)
     return sim
 
 
@@ -417,13 +483,12 @@ def run_gap(out: Path, settings, *, recording: Path | None = None, dem: Path | N
             progress(f"step {len(steps) + 1}: no candidate improves the held-out fit significantly "
                      f"({fit_s:.1f} s)")
             break
-        effect = gap_effects.to_effect(winner, k)
-        effects.append(effect)
-        new_bus = bus.replace(effects=tuple(effects))
+        winner, new_state = _confirmed(winner, ranking, effects, bus, drive, windows,
+                                       measured_w, cfg, k)
+        effects.append(gap_effects.to_effect(winner, k))
         step_path = gap_dir / f"bus_step{k}.toml"
         gap_effects.write_bus_with_effects(bus_path, step_path,
                                            [e for e in effects if e not in bus.effects], out)
-        new_state = evaluate(new_bus, drive, windows, measured_w, cfg)
         steps.append({"step": k, "effect": winner["effect"], "form": winner["form"],
                       "parameters": winner["parameters"], "evidence": winner["evidence"],
                       "bus_file": str(step_path.relative_to(out)),
@@ -439,9 +504,12 @@ def run_gap(out: Path, settings, *, recording: Path | None = None, dem: Path | N
         if partner is not None:  # found jointly: its partner is the next step
             state, effects = _add_partner(partner, winner, state, effects, bus, bus_path, drive,
                                           windows, measured_w, cfg, steps, out, progress)
-        if len(effects) - len(bus.effects) >= 2:
+        for _ in range(int(cfg["refit_iterations"])):  # Gauss-Newton on the amplitudes
+            before_rmse = state.metrics["fuel_rate_rmse_g_per_h"]
             state, effects = _refit(effects, bus, bus_path, drive, windows, measured_w, cfg,
                                     state, steps, out, progress)
+            if state.metrics["fuel_rate_rmse_g_per_h"] >= before_rmse:
+                break
     final_tables = gap_tables.regime_table(drive, windows, state.residual, cfg)
     verdict = gap_tables.verdict(steps, final_tables, state, cfg)
     if steps:
@@ -466,10 +534,31 @@ def run_gap(out: Path, settings, *, recording: Path | None = None, dem: Path | N
     return report
 
 
+def _confirmed(winner, ranking, effects, bus, drive, windows, measured_w, cfg, k):
+    """The winner's form among the accepted candidates of the same effect (e.g. the grade
+    from the smoothed altitude and the fused one), the one whose re-simulation leaves the
+    smaller RMSE: their held-out scores come from the linearised model, which may tie where
+    the real model does not (a grade that puts the engine into fuel cut)."""
+    from identification import gap_effects
+
+    same = [c for c in ranking if c["accepted"] and c["effect"] == winner["effect"]]
+    best = None
+    for c in same[:int(cfg["confirm_alternatives"]) + 1]:
+        trial = evaluate(bus.replace(effects=tuple(effects) + (gap_effects.to_effect(c, k),)),
+                         drive, windows, measured_w, cfg)
+        if best is None or (trial.metrics["fuel_rate_rmse_g_per_h"]
+                            < best[1].metrics["fuel_rate_rmse_g_per_h"]):
+            best = (c, trial)
+    return best
+
+
 def _refit(effects, bus, bus_path, drive, windows, measured_w, cfg, state, steps, out,
            progress):
-    """Re-fit the added effects' amplitudes together (gap_effects.refit_amplitudes); kept
-    when the re-simulated residual is smaller, recorded in the last step."""
+    """Re-fit the added effects' amplitudes together (gap_effects.refit_amplitudes) on the
+    re-simulated residual, linearised again around it (one Gauss-Newton step: a fit
+    linearised around the model without the effect is off where the effect is large, e.g.
+    a mass that changes the converter's slip); kept when the re-simulated residual is
+    smaller, recorded in the last step."""
     from identification import gap_effects
 
     start = time.perf_counter()

@@ -564,8 +564,9 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
             lo, hi = cat["vehicle_mass_total_kg"]
             folds = interleaved_folds(lin.windows, lin.drive, int(cfg["cv_blocks"]),
                                       cfg["window_s"])
+            seg_variant = _mass_variant(lin, mbase, chans, starts)
             out.append(Candidate("passenger_mass", "road_force",
-                                 [_mass_variant(lin, mbase, chans, starts)], 0,
+                                 [seg_variant], 0,
                                  _bounds_check([("lightest segment's mass (kg)",
                                                  lambda p: mass + min(p["segment_mass_kg"]), lo, hi),
                                                 ("heaviest segment's mass (kg)",
@@ -578,6 +579,8 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
                                  folds=folds,
                                  extra={"cv": f"{cfg['cv_blocks']} folds of 10 s chunks "
                                               "interleaved within the segments"}))
+            out[-1].custom = (lambda r, k, v=seg_variant, f=folds:
+                              segment_mass_fit(v, r, k, f, cat["segment_mass_sigma_kg"]))
         else:
             out.append(skipped("passenger_mass", "fewer than 3 stop-to-stop segments"))
 
@@ -757,6 +760,50 @@ def fused_grade_fit(lin: Linearisation, r: np.ndarray, k: int, dist: np.ndarray,
             "fit": fit, "effective_parameters": edf}
 
 
+def segment_mass_fit(v: Variant, r: np.ndarray, k: int, folds: np.ndarray,
+                     sigma_kg: float) -> dict:
+    """Masses per stop-to-stop segment as random effects around a common mass: Δm_s = μ + u_s,
+    u_s ~ N(0, ``sigma_kg``²) (passengers boarding and alighting), μ free; the Gaussian
+    (Tikhonov) least squares of the linearised fuel residual, noise from its white-noise
+    level (a hierarchical shrinkage estimate, Efron & Morris, JASA 70, 1975). Without the
+    prior a segment whose accelerations are held out is told only by its cruise, where a
+    mass hardly costs fuel; with it such a segment falls back to the drive's mean."""
+    from identification.gap_tables import white_noise_level
+
+    X = v.X
+    S = X.shape[1]
+    sr = max(white_noise_level(r), 1e-6)
+    P = np.eye(S) - np.full((S, S), 1.0 / S)
+    prior = P.T @ P / sigma_kg ** 2 + 1e-12 * np.eye(S)
+
+    def solve(mask):
+        A = X[mask].T @ X[mask] / sr ** 2 + prior
+        return np.linalg.solve(A, X[mask].T @ r[mask] / sr ** 2), A
+
+    theta, A = solve(np.ones(r.size, bool))
+    fit = X @ theta
+    pred = np.zeros(r.size)
+    gain = np.zeros(k)
+    for f in range(k):
+        tf, _ = solve(folds != f)
+        pred[folds == f] = X[folds == f] @ tf
+        e_new, e_old = r[folds == f] - pred[folds == f], r[folds == f]
+        gain[f] = float(e_old @ e_old - e_new @ e_new)
+    sse0, sse1 = float(r @ r), float((r - fit) @ (r - fit))
+    edf = float(np.trace(np.linalg.solve(A, X.T @ X))) / sr ** 2
+    half = 1.96 * np.sqrt(np.diag(np.linalg.inv(A)))
+    n = r.size
+    return {"variant": v, "theta": theta,
+            "parameters": {**v.parameters, "segment_mass_kg": [float(x) for x in theta]},
+            "ci95_half_width": {"segment_mass_kg": [float(h) for h in half]},
+            "ci95_vector": half, "sse_before": sse0, "sse_after": sse1,
+            "in_sample_improvement_pct": 100.0 * (1 - sse1 / sse0) if sse0 > 0 else 0.0,
+            "cv_improvement_pct": 100.0 * float(gain.sum()) / sse0 if sse0 > 0 else 0.0,
+            "cv_t": diebold_mariano(r, pred), "cv_fold_gain": gain.tolist(),
+            "delta_bic": float(n * math.log(max(sse1, 1e-12) / sse0) + edf * math.log(n)),
+            "fit": fit, "effective_parameters": edf}
+
+
 def _mass_variant(lin: Linearisation, base: dict, chans: dict, starts) -> Variant:
     """Per-segment masses: one feature per segment (the form is linear in each Δm)."""
     starts = [float(s) for s in starts]
@@ -849,7 +896,7 @@ AMPLITUDES = {"fan_cubic": {"power_w": True}, "aircon_cycling": {"power_w": True
               "constant_power": {"power_w": False}, "gated_power": {"power_w": False},
               "road_force": {"constant_n": False, "linear_n_s_per_m": False,
                              "quadratic_n_s2_per_m2": False, "inertial_mass_kg": False,
-                             "grade_mass_kg": False}}
+                             "grade_mass_kg": False, "segment_mass_kg": False}}
 
 
 def refit_amplitudes(effects: list[Effect], drive, windows, state, cfg) -> list[Effect]:
@@ -863,22 +910,48 @@ def refit_amplitudes(effects: list[Effect], drive, windows, state, cfg) -> list[
     for j, e in enumerate(effects):
         for name, nonneg in AMPLITUDES.get(e.form, {}).items():
             value = e.parameters.get(name)
+            if isinstance(value, (list, tuple)):  # one amplitude per segment
+                for i in range(len(value)):
+                    unit = {**e.parameters, **_zeroed(e), name: [float(i == j2) for j2 in
+                                                                 range(len(value))]}
+                    cols.append(lin.features(Effect("unit", e.form, unit).power_w(
+                        lin.n, _mass_channels(lin, unit))))
+                    index.append((j, name, i))
+                    lo.append(-float(value[i]) if nonneg else -np.inf)
+                continue
             if not isinstance(value, (int, float)) or value == 0:
                 continue
-            unit = {**e.parameters, **{k: (1.0 if k == name else 0.0)
-                                       for k in AMPLITUDES[e.form] if k in e.parameters}}
+            unit = {**e.parameters, **_zeroed(e), name: 1.0}
             cols.append(lin.features(Effect("unit", e.form, unit).power_w(lin.n, lin.channels)))
-            index.append((j, name))
+            index.append((j, name, None))
             lo.append(-float(value) if nonneg else -np.inf)
     if not cols:
         return effects
     X = np.column_stack(cols)
     delta = _solve(X.T @ X, X.T @ state.residual, np.asarray(lo), np.full(len(cols), np.inf))
     out = list(effects)
-    for (j, name), d in zip(index, delta):
-        params = {**out[j].parameters, name: float(f"{out[j].parameters[name] + d:.6g}")}
-        out[j] = replace(out[j], parameters=params)
+    for (j, name, i), d in zip(index, delta):
+        value = out[j].parameters[name]
+        if i is None:
+            value = float(f"{value + d:.6g}")
+        else:
+            value = [float(f"{x + d:.6g}") if k == i else x for k, x in enumerate(value)]
+        out[j] = replace(out[j], parameters={**out[j].parameters, name: value})
     return out
+
+
+def _zeroed(e: Effect) -> dict:
+    """The effect's amplitudes at 0 (lists: every element)."""
+    return {k: ([0.0] * len(e.parameters[k]) if isinstance(e.parameters[k], (list, tuple))
+                else 0.0) for k in AMPLITUDES.get(e.form, {}) if k in e.parameters}
+
+
+def _mass_channels(lin: "Linearisation", params: dict) -> dict:
+    """The channels a per-segment mass reads (the cycle's grade as its grade channel)."""
+    ch = params.get("grade_channel")
+    if ch and ch not in lin.channels:
+        return {**lin.channels, ch: lin.drive.cycle.grade}
+    return lin.channels
 
 
 def write_bus_with_effects(bus_path, dest, effects, out) -> None:

@@ -79,7 +79,7 @@ def label_steady(aligned: pl.DataFrame, cfg: dict, dt_s: float | None = None) ->
     if aligned.height < 2:
         return aligned.with_columns(pl.lit(False).alias("steady"),
                                     pl.lit("missing_signal").alias("reason"))
-    dt = dt_s or float(np.median(np.diff(aligned["time_s"].to_numpy())))
+    dt = dt_s or grid_step(aligned["time_s"].to_numpy())
     w = max(3, int(round(cfg["window_s"] / dt)) | 1)
     roll = dict(window_size=w, center=True, min_samples=w)
     speed, torque = pl.col("engine_speed_rpm"), pl.col("engine_map_torque_nm")
@@ -120,6 +120,13 @@ def label_steady(aligned: pl.DataFrame, cfg: dict, dt_s: float | None = None) ->
     return (labelled.with_columns(reason.alias("reason"))
             .drop("_valid", "_cut", "_shift", "_speed_min")
             .with_columns(pl.col("reason").is_null().alias("steady")))
+
+
+def grid_step(time_s: np.ndarray) -> float:
+    """The time step of an aligned table's grid, s: the median spacing rounded to 1 µs (on
+    epoch seconds the spacing of k·dt jitters by float rounding, ~0.2 µs; a piece of a
+    recording and the whole then use the same step)."""
+    return round(float(np.median(np.diff(time_s))), 6)
 
 
 def window_line(x: np.ndarray, w: int, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -287,14 +294,19 @@ def bin_table(stats: PointStats) -> pl.DataFrame:
 
 
 # ---- files ---------------------------------------------------------------------------------
-def points(aligned: pl.DataFrame, cfg: dict, dt_s: float | None = None
-           ) -> tuple[PointStats, pl.DataFrame]:
-    """The stage on one aligned table: statistics and the steady samples."""
+def points(aligned: pl.DataFrame, cfg: dict, dt_s: float | None = None,
+           own: tuple[float, float] | None = None) -> tuple[PointStats, pl.DataFrame]:
+    """The stage on one aligned table: statistics and the steady samples. With ``own`` =
+    (t0, t1) every sample is labelled, but only those with t0 <= time_s < t1 are counted:
+    a piece of a recording aligned with some of its neighbours' samples around it (busmap
+    fleet) has the same windows as the whole, and the pieces' counts sum to the whole's."""
     missing = [c for c in NEEDED if c not in aligned.columns]
     if missing:
         raise InputError(f"not an aligned table: no column(s) {', '.join(missing)}")
-    dt = dt_s or float(np.median(np.diff(aligned["time_s"].to_numpy())))
+    dt = dt_s or grid_step(aligned["time_s"].to_numpy())
     labelled = label_steady(aligned, cfg, dt)
+    if own is not None:
+        labelled = labelled.filter((pl.col("time_s") >= own[0]) & (pl.col("time_s") < own[1]))
     return accumulate(labelled, cfg, dt), steady_samples(labelled, cfg)
 
 

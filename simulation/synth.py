@@ -209,16 +209,50 @@ class _Frames:
                           np.concatenate(self.data)[order], np.zeros(n, np.int16), ["can0"])
 
 
-class _Sampler:
-    """Simulation columns at arbitrary times: linear for quantities, held for states."""
+#: Columns of a simulation row that act over its whole step (the torques, the driver's
+#: commands, the fuel they burn): their instant is the step's midpoint.
+OVER_THE_STEP = ("engine_indicated_torque_nm", "engine_friction_torque_nm",
+                 "aux_known_torque_nm", "pedal", "brake", "fuel_rate_l_per_h")
 
-    def __init__(self, sim, extra: dict[str, np.ndarray] | None = None) -> None:
+
+def sample_times_s(sim, mode: str) -> dict[str, np.ndarray]:
+    """The instant each simulation column's row value belongs to, s (``mode`` as
+    :func:`simulation.vehicle.simulate`'s; the backward mode's rows are all at t_i).
+
+    The forward mode steps the vehicle explicitly: row i holds the speed at the step's
+    start, and what acts over [t_i, t_i+1] — torques, commands, fuel — belongs to its
+    midpoint, as does the engine's operating point with the converter open (implicit
+    midpoint rule; locked, the engine turns with the turbine at the start speed). A real
+    bus's signals are one continuous motion sampled at the send instants, so each value is
+    placed at its own instant. Sampling every column at t_i instead put the torque half a
+    step off the acceleration it causes (J·ω̈·Δt/2, m·ȧ·Δt/2), a bias no recording has."""
+    t = sim["time_s"].to_numpy().astype(float)
+    if mode != "forward":
+        return {}
+    dt = np.diff(t, append=t[-1] + (t[-1] - t[-2] if len(t) > 1 else 0.1))
+    times = {c: t + dt / 2.0 for c in OVER_THE_STEP if c in sim.columns}
+    if "lockup" in sim.columns:
+        # np.interp needs non-decreasing instants: a locked row after an open one may share
+        # an instant with it, never cross.
+        open_ = 1.0 - sim["lockup"].to_numpy().astype(float)
+        for c in ("engine_speed_rpm", "turbine_speed_rpm"):
+            times[c] = t + dt / 2.0 * open_
+    return times
+
+
+class _Sampler:
+    """Simulation columns at arbitrary times: linear for quantities (each at its own instant,
+    :func:`sample_times_s`), held for states."""
+
+    def __init__(self, sim, extra: dict[str, np.ndarray] | None = None,
+                 mode: str = "forward") -> None:
         self.t = sim["time_s"].to_numpy()
         self.cols = {c: sim[c].to_numpy() for c in sim.columns}
         self.cols.update(extra or {})
+        self.times = sample_times_s(sim, mode)
 
     def lin(self, name: str, times: np.ndarray) -> np.ndarray:
-        return np.interp(times, self.t, self.cols[name].astype(float))
+        return np.interp(times, self.times.get(name, self.t), self.cols[name].astype(float))
 
     def hold(self, name: str, times: np.ndarray) -> np.ndarray:
         k = np.clip(np.searchsorted(self.t, times, side="right") - 1, 0, len(self.t) - 1)
@@ -501,11 +535,13 @@ def synthesize(sim, bus, route: Route, cfg: dict, *, seed: int, noise: bool = Tr
     enc = DatabaseEncoder(dbc_path)
     frames = _Frames(cfg["start_ns"], cfg["timestamp_resolution_ns"])
     t_sim = sim["time_s"].to_numpy()
-    s = _Sampler(sim, {"fuel_used_l": cumulative(t_sim, sim["fuel_rate_l_per_h"].to_numpy()) / 3600.0})
+    s = _Sampler(sim, {"fuel_used_l": cumulative(t_sim, sim["fuel_rate_l_per_h"].to_numpy()) / 3600.0},
+                 mode=cfg["mode"])
     end_s = float(t_sim[-1])
     ref = reference_torque_nm(bus)
     ctx = {"reference_torque_nm": ref,
-           "fuel_signal": fuel_rate_signal(t_sim, sim["fuel_rate_l_per_h"].to_numpy(),
+           "fuel_signal": fuel_rate_signal(s.times.get("fuel_rate_l_per_h", t_sim),
+                                           sim["fuel_rate_l_per_h"].to_numpy(),
                                            cfg["fuel_lag_s"], cfg["fuel_average_s"])}
     out = Synthesis(frames=None, reference_torque_nm=ref)  # type: ignore[arg-type]
     noise_cfg = cfg if noise else {**cfg, "noise_sigma": {}}

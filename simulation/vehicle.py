@@ -69,6 +69,11 @@ _GRID_RPM, _GRID_NM = 10.0, 5.0
 #: A cycle channel with the passengers' mass at each step (kg, added to the bus's mass in
 #: the road load: boarding and alighting at stops; busmap synth ``passengers_max``).
 PASSENGER_MASS_CHANNEL = "passenger_mass_kg"
+#: Cycle channels with the gear and lockup state the bus recorded (ETC2 SPN 523, ETC1 SPN
+#: 573): when a cycle has both, the backward mode drives in them instead of the TCU model's
+#: (a recorded drive re-simulated as it happened; busmap gap).
+RECORDED_GEAR_CHANNEL = "recorded_gear"
+RECORDED_LOCKUP_CHANNEL = "recorded_lockup"
 #: The auxiliaries in the order _Auxiliaries.step returns their powers.
 AUXILIARIES_ORDER = ("alternator", "fan", "aircon", "air_compressor", "steering")
 #: The result's columns in order (the contract; see :func:`simulate`).
@@ -136,6 +141,15 @@ class SimulationSummary:
 
 
 # ---- plain-float tables --------------------------------------------------------------------
+def _gearbox_out(t_turb: float, ratio: float, eff: float, i_axle: float, eta_axle: float,
+                 r_m: float) -> tuple[float, float]:
+    """(gearbox output torque N m, wheel force N) of turbine torque ``t_turb`` N m; the
+    losses always against the power flow (efficiency divides when driven from the wheels)."""
+    t_o = t_turb * ratio * eff if t_turb >= 0.0 else t_turb * ratio / eff
+    t_w = t_o * i_axle * eta_axle if t_o >= 0.0 else t_o * i_axle / eta_axle
+    return t_o, t_w / r_m
+
+
 def _lin(xs: list, ys: list, x: float) -> float:
     """Linear interpolation on sorted breakpoints, held at the ends (np.interp on floats)."""
     if x <= xs[0]:
@@ -355,7 +369,7 @@ def _forward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
     c_fe, c_ace, c_nf, c_cool, c_tfl, c_dd = (cols[k] for k in names[29:35])
 
     v = target[0]
-    n_prev = idle
+    n_prev = n_last = idle  # the engine's state, and the last row's operating speed
     # A trace may start moving: let the TCU find its gear for the initial speed first.
     for _ in range(gb.gear_count):
         tcu.step(v * out_per_v, 0.0, bus.shift.min_time_in_gear_s)
@@ -385,13 +399,13 @@ def _forward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
             gear, lock = 0, False
         ratio = ratios[gear]
         n_t = n_out * ratio
-        # Auxiliaries at last step's engine speed (a 0.1 s lag, far below their time scales).
-        p_alt, p_fan, p_ac, p_air, p_st = aux.step(dt, n_prev, v, brake, fuel_power)
+        # Auxiliaries at last row's engine speed (a 0.1 s lag, far below their time scales).
+        p_alt, p_fan, p_ac, p_air, p_st = aux.step(dt, n_last, v, brake, fuel_power)
         p_aux = p_alt + p_fan + p_ac + p_air + p_st
         if aux.data:
-            aux.step_data(i, n_prev)
+            aux.step_data(i, n_last)
             p_aux += aux.data_w
-        t_aux = p_aux / (n_prev * RAD_S_PER_RPM) if n_prev > ENGINE_RUNNING_RPM else 0.0
+        t_aux = p_aux / (n_last * RAD_S_PER_RPM) if n_last > ENGINE_RUNNING_RPM else 0.0
         # Idle governor (engine.IdleGovernor on floats), evaluated at the new speed inside
         # the implicit step: the indicated torque it asks for is gov_0 − gov_k · n.
         gov_k = kp + ki * dt
@@ -407,25 +421,38 @@ def _forward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
             t_p = t_i - t_f - t_aux
             t_j, nu, mu = 0.0, 1.0, 1.0
             t_turb = t_p
+            n_row = n
         else:
+            # Implicit midpoint rule: the torques act at the step's midpoint speeds — the
+            # engine's n_m = (n_i + n_i+1)/2 and the turbine's, halfway to where the
+            # vehicle's own step takes it — so that speeds, torques and the converter's
+            # speed ratio belong to one instant (a backward-Euler engine against a turbine
+            # speed from the step's start put ν Δν ≈ ṅ_t Δt / n off the torque that
+            # came of it). The idle governor acts on the new speed, as an ECU would.
             n = n_prev
-            for _ in range(4):
-                t_imax = _lin(n_fl, t_imax_l, n)
+            acc = 0.0
+            for _ in range(6):
+                n_m = 0.5 * (n_prev + n)
+                t_imax = _lin(n_fl, t_imax_l, n_m)
                 t_gov = gov_0 - gov_k * n
                 governs = 0.0 < t_gov < gov_max and t_gov > pedal * t_imax
                 t_gov = min(max(t_gov, 0.0), gov_max)
                 t_i = max(pedal * t_imax, t_gov)
                 t_i = min(max(t_i, 0.0), t_imax)
-                t_f = _lin(n_fl, t_fric_l, n)
+                t_f = _lin(n_fl, t_fric_l, n_m)
+                t_aux_m = p_aux / (n_m * RAD_S_PER_RPM) if n_m > ENGINE_RUNNING_RPM else 0.0
                 if gear:
-                    nu = n_t / n
+                    n_t_m = 0.5 * (n_t + max(v + acc * dt, 0.0) * out_per_v * ratio)
+                    nu = n_t_m / n_m
                     mu, mp, dmp = tab.converter(nu)
-                    s2 = n * n * 1e-6
+                    s2 = n_m * n_m * 1e-6
                     t_p = mp * s2
-                    slope = -dmp * nu * s2 / n + 2.0 * mp * n * 1e-6
+                    slope = 0.5 * (-dmp * nu * s2 / n_m + 2.0 * mp * n_m * 1e-6)
+                    f_w = _gearbox_out(mu * t_p, ratio, effs[gear], i_a, eta_a, r)[1]
+                    acc = (f_w - f_roll - f_aero - f_grade - brake * fmax_brake) / m_eff
                 else:
                     nu, mu, t_p, slope = 1.0, 1.0, 0.0, 0.0
-                resid = (n - n_prev) - dt * k_rpm * (t_i - t_f - t_aux - t_p)
+                resid = (n - n_prev) - dt * k_rpm * (t_i - t_f - t_aux_m - t_p)
                 slope = (slope if slope > 0.0 else 0.0) + (gov_k if governs else 0.0)
                 step = resid / (1.0 + dt * k_rpm * slope)
                 n -= step
@@ -435,28 +462,28 @@ def _forward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
                     break
             if n <= n_floor:
                 clamped += 1
-            # The final operating point, at the speed found.
-            t_imax = _lin(n_fl, t_imax_l, n)
+            # The final operating point, at the midpoint of the speeds found.
+            n_m = 0.5 * (n_prev + n)
+            t_imax = _lin(n_fl, t_imax_l, n_m)
             t_gov = min(max(gov_0 - gov_k * n, 0.0), gov_max)
             t_i = min(max(max(pedal * t_imax, t_gov), 0.0), t_imax)
-            t_f = _lin(n_fl, t_fric_l, n)
+            t_f = _lin(n_fl, t_fric_l, n_m)
+            t_aux = p_aux / (n_m * RAD_S_PER_RPM) if n_m > ENGINE_RUNNING_RPM else 0.0
             if gear:
-                nu = n_t / n
+                n_t = 0.5 * (n_t + max(v + acc * dt, 0.0) * out_per_v * ratio)
+                nu = n_t / n_m
                 mu, mp, _ = tab.converter(nu)
-                t_p = mp * n * n * 1e-6
+                t_p = mp * n_m * n_m * 1e-6
                 t_turb = mu * t_p
             else:
-                n_t, nu, mu, t_p, t_turb = n, 1.0, 1.0, 0.0, 0.0
-            # The auxiliaries' power was set at the last speed; their torque is at this one.
-            t_aux = p_aux / (n * RAD_S_PER_RPM) if n > ENGINE_RUNNING_RPM else 0.0
+                n_t, nu, mu, t_p, t_turb = n_m, 1.0, 1.0, 0.0, 0.0
             t_j = t_i - t_f - t_aux - t_p
+            # The row is the step's midpoint operating point; the state goes on from n.
+            n_row = n_m
         raw = gov_0 - gov_k * n
         if 0.0 <= raw <= gov_max:  # conditional integration (anti-windup), as IdleGovernor
             integ += (idle - n) * dt
-        eff = effs[gear]
-        t_o = (t_turb * ratio * eff if t_turb >= 0.0 else t_turb * ratio / eff) if gear else 0.0
-        t_w = t_o * i_a * eta_a if t_o >= 0.0 else t_o * i_a / eta_a
-        f_w = t_w / r
+        t_o, f_w = _gearbox_out(t_turb, ratio, effs[gear], i_a, eta_a, r) if gear else (0.0, 0.0)
         f_b = brake * fmax_brake
         acc = (f_w - f_roll - f_aero - f_grade - f_b) / m_eff
         v_new = v + acc * dt
@@ -466,25 +493,25 @@ def _forward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
             acc = -v / dt
             f_b = f_w - f_roll - f_aero - f_grade - m_eff * acc
         t_map = t_i - t_f
-        fuel_power = (tab.fuel_g_per_h(n, t_map) if t_i > 0.0 else 0.0) * lhv / 3600.0
-        c_v[i], c_ped[i], c_brk[i], c_gear[i], c_lock[i], c_n[i] = v, pedal, brake, gear, lock, n
+        fuel_power = (tab.fuel_g_per_h(n_row, t_map) if t_i > 0.0 else 0.0) * lhv / 3600.0
+        c_v[i], c_ped[i], c_brk[i], c_gear[i], c_lock[i], c_n[i] = v, pedal, brake, gear, lock, n_row
         c_ti[i], c_tf[i], c_ta[i], c_tp[i], c_tj[i] = t_i, t_f, t_aux, t_p, t_j
         c_tk[i] = (((p_alt if "alternator" in known else 0.0)
                     + (p_fan if "fan" in known else 0.0)
                     + (p_ac if "aircon" in known else 0.0)
                     + (p_air if "air_compressor" in known else 0.0)
                     + (p_st if "steering" in known else 0.0) + aux.data_known_w)
-                   / (n * RAD_S_PER_RPM)
-                   if n > ENGINE_RUNNING_RPM else 0.0)
+                   / (n_row * RAD_S_PER_RPM)
+                   if n_row > ENGINE_RUNNING_RPM else 0.0)
         c_nt[i], c_no[i], c_nu[i], c_mu[i], c_tt[i], c_to[i] = n_t, n_out, nu, mu, t_turb, t_o
         c_fw[i], c_fb[i], c_fr[i], c_fa[i], c_fg[i] = f_w, f_b, f_roll, f_aero, f_grade
         c_acc[i] = acc
         c_alt[i], c_fan[i], c_ac[i], c_air[i], c_st[i] = p_alt, p_fan, p_ac, p_air, p_st
         c_fe[i], c_ace[i], c_nf[i] = aux.fan_engaged, aux.aircon_on, aux.fan_speed_rpm
         c_cool[i] = aux.cooling.coolant_k - 273.15
-        c_tfl[i] = _lin(n_fl, tab.t_full, n)
+        c_tfl[i] = _lin(n_fl, tab.t_full, n_row)
         c_dd[i] = pedal * t_imax
-        v, n_prev = v_new, n
+        v, n_prev, n_last = v_new, n, n_row
     cols["gear"] = np.asarray(cols["gear"], np.int64)
     for k in ("lockup", "fan_engaged", "aircon_engaged"):
         cols[k] = np.asarray(cols[k], bool)
@@ -521,8 +548,9 @@ def _backward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
     rated_w = float(np.max(eng.full_load.full_load_torque_nm * eng.full_load.speed_rpm)
                     * RAD_S_PER_RPM)
     pedal = load_from_power(demand.wheel_power_w, rated_w)
-    for _ in range(3):  # TCU load ↔ engine load: a short fixed-point iteration
-        gear, lock = _gears(n_out, pedal, cycle.time_s, bus)
+    recorded = _recorded_gears(cycle, bus)
+    for _ in range(1 if recorded else 3):  # TCU load ↔ engine load: a short fixed point
+        gear, lock = recorded or _gears(n_out, pedal, cycle.time_s, bus)
         if bus.neutral_at_stop:
             gear = np.where(stopped, 0, gear)
             lock = lock & ~stopped
@@ -530,6 +558,18 @@ def _backward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
         pedal = np.clip(np.where(pt["t_pump"] > 0, (pt["t_pump"] + t_fric_of(pt["n"]))
                                  / t_imax_of(pt["n"]), 0.0), 0.0, 1.0)
     return _backward_loop(bus, tab, cycle, on, seed, demand, n_out, gear, lock, pt, t_o_req)
+
+
+def _recorded_gears(cycle: Cycle, bus: BusParameters):
+    """(gear, lockup) from the cycle's recorded channels, or None without both; a gear the
+    gearbox does not have (park, not available) is neutral."""
+    g = cycle.channels.get(RECORDED_GEAR_CHANNEL)
+    lock = cycle.channels.get(RECORDED_LOCKUP_CHANNEL)
+    if g is None or lock is None:
+        return None
+    g = np.round(np.nan_to_num(np.asarray(g, float))).astype(np.int64)
+    g = np.where((g >= 1) & (g <= bus.gearbox.gear_count), g, 0)
+    return g, (np.nan_to_num(np.asarray(lock, float)) > 0.5) & (g > 0)
 
 
 def _gears(n_out, pedal, time_s, bus: BusParameters):

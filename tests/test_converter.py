@@ -65,17 +65,36 @@ def test_mp1000_within_5_percent(run):
 
 
 def test_torque_ratio_rmse(run):
-    """Issue 7 asks for an RMSE of 0.03; measured 0.046 (city12) and 0.030 (artic18) on seed
-    11. The rest is in first-gear pull-aways (μ 0.05–0.07 high at ν 0.4–0.7, 13–21 samples a
-    bin), where the turbine torque comes from the vehicle's acceleration: the bus model steps
-    the vehicle explicitly and the engine implicitly at 10 Hz, so the recorded acceleration is
-    half a step off the torque that made it (reading it 0.05 s later gives 0.010 on city12 but
-    0.036 on artic18, so no constant lead is right). The bound here is what is met, not the
-    issue's; the issue note says so."""
+    """Issue 7: μ(ν) RMSE ≤ 0.03 against the truth (measured 0.014 city12, 0.022 artic18 on
+    seed 11; 0.016–0.022 on seeds 3 and 5). First gear is never locked: its efficiency factor
+    comes from its coupling plateau (without it, artic18's 0.94 first gear against its
+    0.955 second put μ 0.02–0.05 low)."""
     _, truth, doc = run
     nu, mu = np.array(doc["identified"]["speed_ratio"]), np.array(doc["identified"]["torque_ratio"])
     true = np.interp(nu, truth.speed_ratio, truth.torque_ratio)
-    assert np.sqrt(np.mean((mu - true) ** 2)) <= 0.05
+    assert np.sqrt(np.mean((mu - true) ** 2)) <= 0.03
+    assert doc["identified"]["unlocked_gears"]["1"]["source"].startswith("coupling plateau")
+
+
+def test_coupling_plateau_of_a_known_curve():
+    """The plateau level of μ = max(2.4 − 1.6 ν, c) is read back, wherever the knee is."""
+    from identification.converter import coupling_plateau
+
+    cfg = {"speed_ratio_bin": 0.05, "min_bin_samples": 3, "min_coupling_bins": 2,
+           "max_plateau_slope_share": 0.5, "min_branch_drop": 0.2}
+    rng = np.random.default_rng(1)
+    for c in (0.97, 1.0, 1.03):
+        nu = rng.uniform(0.2, 1.0, 3000)  # at least two bins above every knee
+        mu = np.maximum(2.4 - 1.6 * nu, c) + rng.normal(0, 0.01, nu.size)
+        got = coupling_plateau(pl.DataFrame({"speed_ratio": nu, "torque_ratio": mu}), cfg)
+        assert abs(got["plateau_torque_ratio"] - c) < 0.005, (c, got)
+        assert abs(got["coupling_speed_ratio"] - (2.4 - c) / 1.6) < 0.06, (c, got)
+    flat = coupling_plateau(pl.DataFrame({"speed_ratio": nu, "torque_ratio": np.ones(nu.size)}), cfg)
+    assert flat is None  # no falling branch: nothing to calibrate against
+    short = nu < 0.8  # the data stop before the knee (0.875 for c = 1.0): no plateau
+    mu = np.maximum(2.4 - 1.6 * nu, 1.0) + rng.normal(0, 0.01, nu.size)
+    assert coupling_plateau(pl.DataFrame({"speed_ratio": nu[short], "torque_ratio": mu[short]}),
+                            cfg) is None
 
 
 def test_no_etc1_not_identified_exit_0(run, tmp_path):

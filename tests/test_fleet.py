@@ -133,6 +133,7 @@ def fleet_runs(fleet_dir, client, settings):
     out = base / "out"
     lines1, lines2 = [], []
     first = run_fleet(root, out, client, settings, progress=lines1.append)
+    shutil.copytree(out / "city-a", base / "first-city-a")  # two days, for the multi-day check
     vehicle, _, day, _, _ = LATE
     shutil.copy(scratch / f"{vehicle}-{day}" / "recording.mcap", root / vehicle / f"day{day}.mcap")
     second = run_fleet(root, out, client, settings, progress=lines2.append)
@@ -158,8 +159,16 @@ def test_first_run_processes_every_file(fleet_runs):
 
 
 def test_second_run_processes_only_the_new_file(fleet_runs):
-    _, _, second, _, lines = fleet_runs
+    """Only the new file is decoded (a day later: no other file's halo reaches it); city-a's
+    fuel-signal delay is fitted again over its three files, so its files' points are made
+    again with it (and only those), and only city-a and its series are merged again."""
+    _, first, second, _, lines = fleet_runs
     assert second["files"]["processed"] == 1 and second["files"]["failed"] == 0, second["files"]
+    assert second["steps"]["decoded"] == 1 and second["steps"]["points_made"] == 3, second["steps"]
+    assert second["fuel_lag_refitted"] == ["city-a"], second["fuel_lag_refitted"]
+    assert {v: d for v, d in second["fuel_lag"].items() if v != "city-a"} == \
+        {v: d for v, d in first["fuel_lag"].items() if v != "city-a"}
+    assert any("fuel-signal delay of city-a" in ln for ln in lines), lines
     assert second["vehicles"]["city-a"] == 3
     merged = {(g["kind"], g["name"]) for g in second["groups"] if not g.get("reused")}
     assert merged == {("vehicle", "city-a"), ("series", "city12")}, merged
@@ -228,39 +237,123 @@ def whole_city_b(fleet_dir, config):
     return base / "whole-city-b"
 
 
+def _assert_same_points(a: Path, b: Path) -> None:
+    """The same steady samples in the same bins: n identical, sums to rounding."""
+    pa, pb = _bins(a), _bins(b)
+    assert pa.select("speed_bin", "torque_bin", "n").equals(pb.select("speed_bin", "torque_bin", "n"))
+    for col in ("sum_speed_rpm", "sum_indicated_torque_nm", "sum_fuel_g_per_h", "sum2_fuel_g_per_h"):
+        np.testing.assert_allclose(pa[col], pb[col], rtol=1e-9, err_msg=col)
+    lag_a, lag_b = (json.loads((f / "aligned.json").read_text())["identified"]["fuel_lag"]
+                    for f in (a, b))
+    assert lag_a["delay_s"] is not None and abs(lag_a["delay_s"] - lag_b["delay_s"]) < 1e-9
+    assert lag_a["samples"] == lag_b["samples"], (lag_a, lag_b)
+
+
 def test_merge_equals_whole(fleet_runs, whole_city_b):
-    """city-b's fleet result against busmap run on the concatenation of its files. The
-    steady samples differ only at the cut (windows do not span two files) and through the
-    fuel-signal delay (one FOPDT fit per file, sample-weighted, against one over both)."""
-    from simulation.engine import FuelInterpolator
+    """city-b's fleet result against busmap run on the concatenation of its two rotated
+    files, to floating-point noise: each file was aligned with the edges of its neighbour
+    (the halo) on the absolute grid and counted only the samples it owns, the fuel-signal
+    delay was fitted once to the files' concatenated fit inputs, and the vehicle's
+    aligned table is every owned row with the friction curve of all of them. Sums are
+    summed in another order (rtol 1e-9); the maps are fitted to them (rtol 1e-6)."""
     from simulation.maps import read_vfld, read_vmap, read_vtcc
 
     fleet = fleet_runs[0] / "city-b"
-    a, b = _bins(fleet), _bins(whole_city_b)
-    assert abs(a["n"].sum() - b["n"].sum()) <= 0.01 * b["n"].sum(), (a["n"].sum(), b["n"].sum())
-    lag_a = json.loads((fleet / "aligned.json").read_text())["identified"]["fuel_lag"]["delay_s"]
-    lag_b = json.loads((whole_city_b / "aligned.json").read_text())["identified"]["fuel_lag"]["delay_s"]
-    assert abs(lag_a - lag_b) < 0.05, (lag_a, lag_b)
+    _assert_same_points(fleet, whole_city_b)
+    ta = pl.read_parquet(fleet / "aligned.parquet")
+    tb = pl.read_parquet(whole_city_b / "aligned.parquet")
+    assert ta.columns == tb.columns and ta.height == tb.height > 1000
+    for col in ta.columns:
+        x, y = (t[col].cast(pl.Float64).to_numpy() for t in (ta, tb))
+        np.testing.assert_array_equal(np.isnan(x), np.isnan(y), err_msg=col)
+        np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-9, equal_nan=True, err_msg=col)
     fa, fb = read_vfld(fleet / "maps" / "engine.vfld"), read_vfld(whole_city_b / "maps" / "engine.vfld")
-    # inside the speeds the data supports (outside, both extrapolate their fits)
-    lo, hi = json.loads((whole_city_b / "torque" / "torque.json").read_text())[
-        "identified"]["motoring"]["supported_rpm"]
-    inside = (fa.speed_rpm >= lo) & (fa.speed_rpm <= hi)
-    assert inside.sum() >= 5 and np.array_equal(fa.speed_rpm, fb.speed_rpm)
-    np.testing.assert_allclose(fa.full_load_torque_nm, fb.full_load_torque_nm, rtol=0.005, atol=2.0)
-    np.testing.assert_allclose(fa.motoring_torque_nm[inside], fb.motoring_torque_nm[inside],
-                               atol=1.0)
+    np.testing.assert_array_equal(fa.speed_rpm, fb.speed_rpm)
+    np.testing.assert_allclose(fa.full_load_torque_nm, fb.full_load_torque_nm, rtol=1e-6)
+    np.testing.assert_allclose(fa.motoring_torque_nm, fb.motoring_torque_nm, rtol=1e-6)
     ca, cb = read_vtcc(fleet / "maps" / "converter.vtcc"), read_vtcc(whole_city_b / "maps" / "converter.vtcc")
-    np.testing.assert_allclose(ca.torque_ratio, cb.torque_ratio, atol=0.02)
-    ma = FuelInterpolator(read_vmap(fleet / "maps" / "engine.vmap"))
-    mb = FuelInterpolator(read_vmap(whole_city_b / "maps" / "engine.vmap"))
-    clean = pl.read_parquet(whole_city_b / "outliers" / "clean.parquet").filter(~pl.col("rejected"))
-    n, t = clean["engine_speed_rpm"].to_numpy(), clean["torque_nm"].to_numpy()
-    a, b = ma(n, t, outside="nan"), mb(n, t, outside="nan")
-    keep = np.isfinite(a) & np.isfinite(b)
-    assert keep.sum() > 10
-    diff = np.abs(a[keep] - b[keep]) / np.maximum(b[keep], 1.0)
-    assert np.median(diff) < 0.005 and diff.max() < 0.03, (np.median(diff), diff.max())
+    np.testing.assert_allclose(ca.torque_ratio, cb.torque_ratio, rtol=1e-6)
+    ma, mb = read_vmap(fleet / "maps" / "engine.vmap"), read_vmap(whole_city_b / "maps" / "engine.vmap")
+    np.testing.assert_array_equal(ma.speed_rpm, mb.speed_rpm)
+    np.testing.assert_array_equal(ma.torque_nm, mb.torque_nm)
+    np.testing.assert_allclose(ma.fuel_g_per_h, mb.fuel_g_per_h, rtol=1e-6, atol=1e-6)
+
+
+def test_points_own_pieces_sum_to_the_whole(whole_city_b, config, tmp_path):
+    """busmap points --own: the whole aligned table cut at its middle, each piece counted
+    with all samples labelled; merged, the pieces are the whole's bins and counts, and the
+    pieces' points.json is the stage's (coverage, steady share, the span owned)."""
+    aligned = whole_city_b / "aligned.parquet"
+    t = pl.read_parquet(aligned, columns=["time_s"])["time_s"].to_numpy()
+    cut = float(t[len(t) // 2])
+    for name, span in (("first", f"{t[0] - 1.0},{cut}"), ("second", f"{cut},inf")):
+        busmap("--config", config[0], "points", aligned, "--own", span, "-o", tmp_path / name,
+               "--quiet")
+    busmap("--config", config[0], "points", "--merge", tmp_path / "first", tmp_path / "second",
+           "-o", tmp_path / "merged" / "points", "--quiet")
+    whole = pl.read_parquet(whole_city_b / "points" / "bins.parquet").sort("speed_bin", "torque_bin")
+    merged = _bins(tmp_path / "merged")
+    assert merged.select("speed_bin", "torque_bin", "n").equals(whole.select("speed_bin", "torque_bin", "n"))
+    np.testing.assert_allclose(merged["sum_fuel_g_per_h"], whole["sum_fuel_g_per_h"], rtol=1e-9)
+    doc = json.loads((tmp_path / "second" / "points.json").read_text())
+    want = json.loads((whole_city_b / "points" / "points.json").read_text())
+    assert doc["identified"]["owned_s"] == [cut, float("inf")]
+    assert set(doc["identified"]) - {"owned_s"} == set(want["identified"])
+    assert set(doc["counts"]) == set(want["counts"])
+    halves = [json.loads((tmp_path / n / "points.json").read_text())["counts"]
+              for n in ("first", "second")]
+    assert sum(c["samples"] for c in halves) == want["counts"]["samples"]
+    assert sum(c["steady"] for c in halves) == want["counts"]["steady"]
+    res = busmap("--config", config[0], "points", aligned, "--own", "5,1", "-o", tmp_path / "bad",
+                 check=False)
+    assert res.returncode == 2 and "Traceback" not in res.stderr and "T0" in res.stderr, res.stderr
+
+
+def test_file_points_are_written_by_the_points_stage(fleet_runs, whole_city_b):
+    """A file's points.json in the fleet has the keys busmap points writes (one writer),
+    with the span the file owns."""
+    out = fleet_runs[0]
+    want = json.loads((whole_city_b / "points" / "points.json").read_text())
+    manifest = json.loads((out / "manifest.json").read_text())["files"]
+    for rel, r in manifest.items():
+        doc = json.loads((out / r["part"] / "points" / "points.json").read_text())
+        assert set(doc) == set(want) and set(doc["counts"]) == set(want["counts"]), rel
+        assert doc["identified"]["owned_s"] == r["own_s"], rel
+        assert doc["identified"]["coverage"]["bins"] > 0, rel
+
+
+@pytest.fixture(scope="session")
+def whole_city_a(fleet_dir, config):
+    """busmap run on a folder of city-a's first two days (a day of silence between them)."""
+    from identification.run import run_all
+
+    base, root, _ = fleet_dir
+    days = base / "city-a-two-days"
+    days.mkdir()
+    for day in (0, 1):
+        shutil.copy(root / "city-a" / f"day{day}.mcap", days / f"day{day}.mcap")
+    log = run_all(days, base / "whole-city-a", config[1], config=str(config[0]),
+                  progress=lambda _: None)
+    return base / "whole-city-a", log
+
+
+def test_run_on_a_multi_day_folder(fleet_runs, fleet_dir, whole_city_a, whole_city_b):
+    """busmap run on two days of one bus finds the EC1 and EEC3 senders (their rate is over
+    the time the bus was heard, not over the night between) and identifies as on one day:
+    every stage runs, the same points and fuel delay as the fleet's city-a (both days,
+    first run), the map as accurate against the truth as a one-day run."""
+    folder, log = whole_city_a
+    bad = {s["stage"]: s.get("error") for s in log["stages"] if s["status"] not in ("ok", "partial")}
+    assert not bad, bad
+    ident = json.loads((folder / "aligned.json").read_text())["identified"]
+    for msg in ("EC1", "EEC3", "EEC1", "LFE"):
+        assert ident["sources"][msg]["source_address"] is not None, ident["sources"][msg]
+        assert msg not in ident["missing_messages"], ident["missing_messages"]
+    assert ident["reference_torque_nm"]["source"] == "EC1 SPN 544"
+    _assert_same_points(fleet_dir[0] / "first-city-a", folder)
+    truth = fleet_dir[2] / "city-a-0" / "truth.vmap"
+    single = _map_error_pct(whole_city_b, truth)
+    assert _map_error_pct(folder, truth) <= max(1.5 * single, 1.5), single
 
 
 def _map_error_pct(folder: Path, truth_vmap: Path) -> float:

@@ -134,20 +134,26 @@ def test_torque_signals_follow_the_engine(clean, bus):
     sim, result = clean["sim"], clean["result"]
     ref = float(round(bus.engine.full_load.full_load_torque_nm.max()))
     assert result.reference_torque_nm == ref
+    from simulation.synth import sample_times_s
+
+    # each column at the instant its row value belongs to (torques: the step's midpoint)
+    at = sample_times_s(sim, "forward")
     t_sim = sim["time_s"].to_numpy()
+    t_mid = at["engine_indicated_torque_nm"]
+    assert np.allclose(t_mid - t_sim, 0.05) and (np.diff(at["engine_speed_rpm"]) >= 0).all()
     eec1 = _main_rows(clean, "EEC1", 0)
     t = result.truth["EEC1"]["time_s"]
     ok = ~_fault_mask(result, "EEC1", len(t))
-    speed = np.interp(t, t_sim, sim["engine_speed_rpm"].to_numpy())
+    speed = np.interp(t, at["engine_speed_rpm"], sim["engine_speed_rpm"].to_numpy())
     assert np.abs(eec1["engine_speed_rpm"].to_numpy()[ok] - speed[ok]).max() <= 0.0625 + 1e-9
-    indicated = np.interp(t, t_sim, sim["engine_indicated_torque_nm"].to_numpy()) / ref * 100
+    indicated = np.interp(t, t_mid, sim["engine_indicated_torque_nm"].to_numpy()) / ref * 100
     # SPN 513 + SPN 4154 (fractional percent, 0.125 % steps)
     actual = eec1["actual_engine_torque_pct"].to_numpy() + eec1["actual_torque_high_res_pct"].to_numpy()
     assert np.abs(actual[ok] - indicated[ok]).max() <= 0.0625 + 1e-9
     eec3 = _main_rows(clean, "EEC3", 0)
     t3 = result.truth["EEC3"]["time_s"]
-    pct513 = np.interp(t3, t_sim, sim["engine_indicated_torque_nm"].to_numpy()) / ref * 100
-    unknown = np.interp(t3, t_sim, (sim["engine_brake_torque_nm"] + sim["aux_torque_nm"]
+    pct513 = np.interp(t3, t_mid, sim["engine_indicated_torque_nm"].to_numpy()) / ref * 100
+    unknown = np.interp(t3, t_mid, (sim["engine_brake_torque_nm"] + sim["aux_torque_nm"]
                                     - sim["aux_known_torque_nm"]).to_numpy()) / ref * 100
     gap = pct513 - eec3["nominal_friction_torque_pct"].to_numpy()
     assert np.abs(gap - unknown).max() <= 0.5 + 1e-9
