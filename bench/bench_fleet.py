@@ -2,10 +2,11 @@
 files, its cost per stage (align runs twice per file), the reduce step, the bytes per file,
 and the overhead against `busmap run` on one file.
 
-Files: ``[fleet.bench] files`` synthetic recordings of ``minutes`` each (busmap synth,
-two vehicles, one day apart), padded to ``frames_per_hour`` with copies of every frame from
-other source addresses (bench_identify.padded: other ECUs sending the same messages, the
-~7 M frames an hour of a real bus; 0 keeps synth's rate). Measured:
+Files: ``[fleet.bench] vehicles`` synthetic drives of ``minutes`` (busmap synth, a day
+apart), padded to ``frames_per_hour`` with copies of every frame from other source
+addresses (bench_identify.padded: other ECUs sending the same messages, the ~7 M frames an
+hour of a real bus; 0 keeps synth's rate), each written as ``pieces`` rotated files (the
+logger's hourly rotation: each file's task reads its neighbours' edges). Measured:
 
 * the map step (scan, phase 1, the fuel-lag fits, phase 2; the cluster's start apart): wall
   time, frames per second, and the CPU seconds of the worker processes
@@ -29,6 +30,7 @@ from __future__ import annotations
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -47,42 +49,59 @@ DAY_NS = 86400 * 10**9
 STEPS = ("decode", "halo", "extend", "align_inputs", "dataset", "align", "points")
 
 
-def _synth(root: Path, n_files: int, minutes: float, frames_per_hour: float) -> list[Path]:
-    procs, files = [], []
-    for k in range(n_files):
-        vehicle, day = f"bench-{k % 2}", k // 2
+def _synth(root: Path, vehicles: int, minutes: float, pieces: int,
+           frames_per_hour: float) -> list[Path]:
+    """One drive of ``minutes`` per vehicle (busmap synth, in parallel), padded to
+    ``frames_per_hour``, written as ``pieces`` rotated files of equal time (a logger's
+    rotation: the frames continue across each cut, so the halo is read)."""
+    procs, drives = [], []
+    for k in range(vehicles):
         folder = root / "synth" / f"{k}"
         procs.append(subprocess.Popen(
             [BUSMAP, "synth", "-o", str(folder), "--minutes", str(minutes), "--seed", str(100 + k),
-             "--no-log", "--vehicle", vehicle, "--start-ns", str(START_NS + day * DAY_NS)],
+             "--no-log", "--vehicle", f"bench-{k}", "--start-ns", str(START_NS + k * DAY_NS)],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
-        files.append((folder / "recording.mcap", root / "fleet" / vehicle / f"day{day}.mcap"))
+        drives.append((folder / "recording.mcap", root / "fleet" / f"bench-{k}"))
     for p in procs:
         if p.wait() != 0:
             raise RuntimeError(f"busmap synth failed: {p.stderr.read()[-1000:]}")
-    for src, dest in files:
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        if frames_per_hour > 0:
-            _pad(src, dest, frames_per_hour)
-        else:
-            src.rename(dest)
-    return [dest for _, dest in files]
+    files = []
+    for src, dest in drives:
+        files += _rotated(src, dest, pieces, frames_per_hour)
+        shutil.rmtree(src.parent)
+    return files
 
 
-def _pad(src: Path, dest: Path, frames_per_hour: float) -> None:
-    """The recording with copies of its frames from other source addresses, up to
-    ``frames_per_hour`` over its span; its metadata (the vehicle) kept."""
+def _rotated(src: Path, dest: Path, pieces: int, frames_per_hour: float) -> list[Path]:
+    """The recording, with copies of its frames from other source addresses up to
+    ``frames_per_hour`` over its span (0: as it is), cut into ``pieces`` files of equal
+    time; its metadata (the vehicle) kept in each."""
+    import numpy as np
+
     from acquisition.frames import concat
     from acquisition.mcap_format import McapFrameWriter, iter_batches, read_metadata
     from bench.bench_identify import padded
 
     frames = concat(list(iter_batches(src)))
-    span_h = (int(frames.timestamp_ns[-1]) - int(frames.timestamp_ns[0])) / 3.6e12
-    big = padded(frames, int(frames_per_hour * span_h))
-    with McapFrameWriter(dest, metadata=read_metadata(src)["busmap.recording"]) as writer:
-        for start in range(0, len(big), 1_000_000):
-            writer.write(big.take(slice(start, start + 1_000_000)))
-    src.unlink()
+    t = frames.timestamp_ns
+    if frames_per_hour > 0:
+        frames = padded(frames, int(frames_per_hour * (int(t[-1]) - int(t[0])) / 3.6e12))
+        # padded() keeps its selection in concatenation order (the copies after the
+        # originals); a logger writes in time order, and the cuts need it
+        frames = frames.take(np.argsort(frames.timestamp_ns, kind="stable"))
+        t = frames.timestamp_ns
+    cuts = np.linspace(int(t[0]), int(t[-1]) + 1, pieces + 1).astype(np.int64)
+    bounds = np.searchsorted(t, cuts)
+    dest.mkdir(parents=True, exist_ok=True)
+    meta = read_metadata(src)["busmap.recording"]
+    out = []
+    for i in range(pieces):
+        path = dest / f"part{i:03d}.mcap"
+        with McapFrameWriter(path, metadata=meta) as writer:
+            for start in range(int(bounds[i]), int(bounds[i + 1]), 1_000_000):
+                writer.write(frames.take(slice(start, min(start + 1_000_000, int(bounds[i + 1])))))
+        out.append(path)
+    return out
 
 
 def _peak_rss_mb() -> float:
@@ -184,12 +203,11 @@ def _versions() -> dict:
 
 
 def run(settings) -> dict:
-    n_files = int(settings.get("fleet.bench.files"))
-    minutes = float(settings.get("fleet.bench.minutes"))
-    per_hour = float(settings.get("fleet.bench.frames_per_hour"))
+    b = settings.section("fleet.bench")
+    vehicles, minutes, pieces = int(b["vehicles"]), float(b["minutes"]), int(b["pieces"])
     with tempfile.TemporaryDirectory(prefix="busmap-bench-fleet-") as tmp:
         tmp = Path(tmp)
-        files = _synth(tmp, n_files, minutes, per_hour)
+        files = _synth(tmp, vehicles, minutes, pieces, float(b["frames_per_hour"]))
         root = tmp / "fleet"
         one = _map_step(root, tmp / "out1", settings, 1)
         two = _map_step(root, tmp / "out2", settings, 2)
@@ -214,7 +232,8 @@ def run(settings) -> dict:
         run_s = _timed("run", files[0], "-o", tmp / "run-one")
         fleet_s = _timed("fleet", single, "-o", tmp / "fleet-one", "--workers", "1")
     return {
-        "files": n_files, "minutes_per_file": minutes, "recorded_hours": round(hours, 3),
+        "vehicles": vehicles, "minutes_per_vehicle": minutes, "files": len(files),
+        "minutes_per_file": round(minutes / pieces, 2), "recorded_hours": round(hours, 3),
         "frames_per_hour": round(one["frames"] / hours),
         "versions": _versions(),
         "command": ".venv/bin/python bench/bench_fleet.py (make bench runs it too)",

@@ -179,12 +179,18 @@ def _willans(torque: np.ndarray, fuel: np.ndarray, at_nm: float) -> float:
     return float(max(fuel[1] + max(slope, 0.0) * (at_nm - torque[1]), 0.0))
 
 
-def converter_curve(converter_identified: dict) -> tuple[ConverterCurve, np.ndarray, dict]:
+def converter_curve(converter_identified: dict, stall_fit_bins: int = 0
+                    ) -> tuple[ConverterCurve, np.ndarray, dict]:
     """The ``.vtcc`` table from converter.json ``identified``, completed to VECTO's rule
-    (ν from 0 to at least 1).  A missing ν = 0 row holds the first row's μ and MP1000
-    (stall values); a table ending below ν = 1 gets the coupling point ν = 1, μ = 1,
-    MP1000 = 0 (no slip, no hydrodynamic torque: VDI 2153; Naunheimer et al., *Automotive
-    Transmissions*, 2nd ed., §7.4).  Returns the curve, "extrapolated" per row and counts."""
+    (ν from 0 to at least 1).  A missing ν = 0 row takes MP1000 of the first row and μ of
+    the straight line through the ``stall_fit_bins`` lowest rows, where that falls towards
+    the coupling point: below the coupling point a Trilok converter's torque ratio falls
+    nearly linearly from its stall value (VDI 2153; Naunheimer et al., *Automotive
+    Transmissions*, 2nd ed., §7.4, Fig. 7.29), so holding the lowest measured μ down to
+    stall would understate the torque multiplied at every pull-away (without such a line,
+    or with ``stall_fit_bins`` < 2, the first row's μ is held).  A table ending below ν = 1
+    gets the coupling point ν = 1, μ = 1, MP1000 = 0 (no slip, no hydrodynamic torque).
+    Returns the curve, "extrapolated" per row and counts."""
     nu = np.asarray(converter_identified["speed_ratio"], float)
     mu = np.asarray(converter_identified["torque_ratio"], float)
     mp = np.asarray(converter_identified["mp1000_nm"], float)
@@ -200,7 +206,14 @@ def converter_curve(converter_identified: dict) -> tuple[ConverterCurve, np.ndar
         raise InputError("converter.json has no usable row (finite ν ≥ 0, μ > 0)")
     extra = np.zeros(nu.size, bool)
     if nu[0] > 0:
-        nu, mu, mp = np.r_[0.0, nu], np.r_[mu[0], mu], np.r_[mp[0], mp]
+        mu_stall = mu[0]
+        k = min(stall_fit_bins, nu.size)
+        if k >= 2:
+            slope, at_zero = np.polyfit(nu[:k], mu[:k], 1)
+            if slope < 0 and at_zero > mu[0]:
+                mu_stall = float(at_zero)
+                counts["stall_torque_ratio_from_line_through_rows"] = int(k)
+        nu, mu, mp = np.r_[0.0, nu], np.r_[mu_stall, mu], np.r_[mp[0], mp]
         extra = np.r_[True, extra]
     if nu[-1] < 1.0:
         nu, mu, mp = np.r_[nu, 1.0], np.r_[mu, 1.0], np.r_[mp, 0.0]
@@ -592,7 +605,7 @@ def build_maps(out: str | Path, settings) -> dict:
             [float(a), float(b)] for a, b in zip(fuel_map.speed_rpm[extrapolated],
                                                  fuel_map.torque_nm[extrapolated])]
     conv, conv_file, conv_src = _converter(out, docs, assumed, settings, missing, counts,
-                                           identified)
+                                           identified, cfg)
     if fuel_map is not None:
         tables = lookup_tables(fuel_map, extrapolated, curve, grid, int(cfg["lookup_torque_points"]))
         identified["files"].update(_write_grids(folder, tables))
@@ -665,13 +678,13 @@ def _curve_flags(ident: dict, curve: FullLoadCurve) -> dict:
     return out
 
 
-def _converter(out, docs, assumed, settings, missing, counts, identified):
+def _converter(out, docs, assumed, settings, missing, counts, identified, cfg):
     """The converter file of bus.toml: identified (maps/converter.vtcc) or the assumed one
     copied beside it (so the run folder is self-contained)."""
     ident = (docs.get("converter") or {}).get("identified") or {}
     folder = out / "maps"
     if ident.get("speed_ratio"):
-        curve, extra, counts["vtcc"] = converter_curve(ident)
+        curve, extra, counts["vtcc"] = converter_curve(ident, int(cfg["converter_stall_fit_bins"]))
         write_vtcc(curve, folder / "converter.vtcc", "busmap: torque converter "
                    "(converter/converter.json); rows added for VECTO's ν range in maps.json")
         identified["files"]["vtcc"] = "maps/converter.vtcc"

@@ -83,10 +83,18 @@ def other_bus(tmp_path_factory):
     return {"table": table, "doc": doc, "truth": truth}
 
 
-def _truth_at(table: pl.DataFrame, trace: pl.DataFrame, column) -> np.ndarray:
+def _truth_at(table: pl.DataFrame, trace: pl.DataFrame, column, instant: str | None = None
+              ) -> np.ndarray:
+    """The truth trace's ``column`` at the table's times, each row value at the instant it
+    belongs to (simulation.synth.sample_times_s: torques at the step's midpoint, ...);
+    ``instant`` names the column whose instants a derived one shares."""
+    from simulation.synth import sample_times_s
+
     t = table["time_s"].to_numpy() - START_S
     values = column(trace) if callable(column) else trace[column].to_numpy()
-    return np.interp(t, trace["time_s"].to_numpy(), np.asarray(values, float))
+    at = sample_times_s(trace, "forward").get(instant or column if isinstance(column, str)
+                                              else instant, trace["time_s"].to_numpy())
+    return np.interp(t, at, np.asarray(values, float))
 
 
 # ---- the contract --------------------------------------------------------------------------
@@ -136,7 +144,7 @@ def test_map_torque_matches_truth_within_resolution(sample):
     left is a fraction of a step (sample by sample it was ~5 N m, up to 18 at idle)."""
     table, trace = sample["table"], sample["trace"]
     truth = _truth_at(table, trace, lambda t: t["engine_indicated_torque_nm"].to_numpy()
-                      - t["engine_friction_torque_nm"].to_numpy())
+                      - t["engine_friction_torque_nm"].to_numpy(), "engine_indicated_torque_nm")
     d = table["engine_map_torque_nm"].to_numpy() - truth
     # transients: the trace is 10 Hz and the frames are sampled in between; judge the bulk
     d = d[np.isfinite(d)]
@@ -156,7 +164,7 @@ def test_vehicle_channels_match_truth(sample):
     assert np.nanpercentile(np.abs(v), 95) < 0.05
     a = table["acceleration_m_per_s2"].to_numpy() - _truth_at(table, trace, "acceleration_m_per_s2")
     assert abs(np.nanmedian(a)) < 0.01 and np.nanpercentile(np.abs(a), 90) < 0.1
-    nu = table["converter_speed_ratio"].to_numpy() - _truth_at(table, trace, "converter_speed_ratio")
+    nu = table["converter_speed_ratio"].to_numpy() - _truth_at(table, trace, "converter_speed_ratio", "engine_speed_rpm")
     assert np.nanpercentile(np.abs(nu), 95) < 0.01
     mass = table["vehicle_mass_kg"].to_numpy()
     assert np.nanmedian(mass) == pytest.approx(sample["truth"]["vehicle"]["mass_kg"], rel=0.01)

@@ -323,3 +323,24 @@ def test_maps_cli_on_a_missing_folder(tmp_path):
                          capture_output=True, text=True)
     assert res.returncode == 2 and "not a run folder" in res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_vtcc_stall_row_follows_the_falling_branch():
+    """Bins from 0.4 up of a truth μ(ν) that falls linearly to the coupling point: the added
+    ν = 0 row is the line's stall value (not the lowest bin's μ held), MP1000 the first
+    row's; a rising start (no falling branch) or too few bins hold the first row's μ."""
+    from identification.maps import converter_curve
+
+    nu = np.arange(0.4, 0.95, 0.05)
+    truth = np.maximum(2.5 - 1.75 * nu, 1.0)
+    ident = {"speed_ratio": nu.tolist(), "torque_ratio": truth.tolist(),
+             "mp1000_nm": np.linspace(450, 250, nu.size).tolist()}
+    curve, extra, counts = converter_curve(ident, 4)
+    assert curve.speed_ratio[0] == 0.0 and extra[0]
+    assert curve.torque_ratio[0] == pytest.approx(2.5, abs=1e-9)
+    assert curve.mp1000_nm[0] == pytest.approx(450.0)
+    assert counts["stall_torque_ratio_from_line_through_rows"] == 4
+    held, _, _ = converter_curve(ident, 1)
+    assert held.torque_ratio[0] == pytest.approx(truth[0])
+    rising = dict(ident, torque_ratio=(truth[0] + 0.1 * nu).tolist())
+    assert converter_curve(rising, 4)[0].torque_ratio[0] == pytest.approx(truth[0] + 0.04)
