@@ -20,8 +20,9 @@ logger's hourly rotation: each file's task reads its neighbours' edges). Measure
 * bytes per file: its MCAP (read), what it writes to shared storage (dataset and part, by
   kind) and what crosses the network as task arguments and results (fleet.json
   ``throughput.task_bytes``: pickled, Dask's own messages apart);
-* the reduce step's wall time per group, and `busmap fleet` on one file against
-  `busmap run` on it (both as commands, wall time).
+* the reduce step's wall time per group, and per stage for one vehicle of
+  ``reduce_hours`` (unpadded: the stages read the 10 Hz aligned table, not frames);
+* `busmap fleet` on one file against `busmap run` on it (both as commands, wall time).
 
 docs/fleet.md turns these into the cost model of a 100-bus month.
 """
@@ -196,6 +197,33 @@ def _timed(*args) -> float:
     return round(time.perf_counter() - t0, 2)
 
 
+def _reduce_scaling(tmp: Path, settings, hours: float) -> dict:
+    """The reduce step of one vehicle of ``hours`` of recording (busmap synth's own rate,
+    hourly files; its cost follows the aligned rows, 10 Hz whatever the frame rate), on
+    one worker: its wall time, each stage's, the rows read, the worker's peak memory."""
+    from identification.fleet import make_client, run_fleet
+
+    pieces = max(int(round(hours)), 1)
+    _synth(tmp, 1, hours * 60.0, pieces, 0.0)
+    client, cluster = make_client(settings, workers=1)
+    try:
+        report = run_fleet(tmp / "fleet", tmp / "out", client, settings, progress=lambda _: None)
+        rss = max(client.run(_peak_rss_mb).values())
+    finally:
+        client.close()
+        cluster.close()
+    g = report["groups"][0]
+    log = json.loads((tmp / "out" / g["folder"] / "run_log.json").read_text())
+    return {"recorded_hours": hours, "files": pieces, "aligned_rows": g["aligned_rows_used"],
+            "aligned_parquet_mb": round((tmp / "out" / g["folder"] / "aligned.parquet")
+                                        .stat().st_size / 1e6, 1),
+            "reduce_s": g["elapsed_s"],
+            "stages_s": {s["stage"]: s.get("elapsed_s") for s in log["stages"]
+                         if s["stage"] not in ("decode", "align")},
+            "worker_peak_rss_mb": round(rss, 1),
+            "load_average_1min": round(os.getloadavg()[0], 2)}
+
+
 def _versions() -> dict:
     from importlib.metadata import version
 
@@ -231,6 +259,8 @@ def run(settings) -> dict:
         (single / files[0].name).symlink_to(files[0])
         run_s = _timed("run", files[0], "-o", tmp / "run-one")
         fleet_s = _timed("fleet", single, "-o", tmp / "fleet-one", "--workers", "1")
+        long_h = float(b["reduce_hours"])
+        scaling = _reduce_scaling(tmp / "long", settings, long_h) if long_h > 0 else None
     return {
         "vehicles": vehicles, "minutes_per_vehicle": minutes, "files": len(files),
         "minutes_per_file": round(minutes / pieces, 2), "recorded_hours": round(hours, 3),
@@ -242,7 +272,8 @@ def run(settings) -> dict:
         "steps_1_worker": steps,
         "bytes_per_file": traffic,
         "reduce_step": {"groups": groups, "reduce_s": full["throughput"]["reduce_s"],
-                        "task_bytes": full["throughput"]["task_bytes"].get("groups")},
+                        "task_bytes": full["throughput"]["task_bytes"].get("groups"),
+                        "one_long_vehicle": scaling},
         "one_file": {"busmap_run_s": run_s, "busmap_fleet_1_worker_s": fleet_s,
                      "overhead_s": round(fleet_s - run_s, 2),
                      "overhead_pct": round(100 * (fleet_s - run_s) / run_s, 1)},

@@ -219,6 +219,16 @@ class ForceBalance:
         return self.scale(gear) * (x @ self.coef_)
 
 
+def implausible(model: ForceBalance, bounds: dict) -> list[str]:
+    """The coefficients of a fitted force balance outside their physical ranges
+    (``bounds``: name → [low, high] of (1+e)/η, 1/η, f/η, ½ρC_dA/η). A road grade the fit
+    does not see (no VDS pitch on a hilly route) lands in the other terms — negative drag,
+    1/η < 1 — and the turbine torque it would give is not the bus's."""
+    return [f"{name} = {value:.4g} outside [{bounds[name][0]:g}, {bounds[name][1]:g}]"
+            for name, value in zip(ForceBalance.NAMES, model.coef_)
+            if not bounds[name][0] <= value <= bounds[name][1]]
+
+
 def calibrate(s: dict, cfg: dict) -> tuple[ForceBalance | None, dict]:
     """The force balance on locked, driving, unbraked, steady samples."""
     y = s["brake_nm"] * s["i_g"] / s["k_m"]
@@ -412,6 +422,12 @@ def _identify(df, meta, driveline, cfg, assumed, out, ident, nid, counts) -> Non
         if model is None:
             nid.append({"what": "torque ratio μ(ν)", "why": "too few locked-converter samples "
                         "to calibrate the force balance"})
+        elif bad := implausible(model, cfg["force_balance_bounds"]):
+            nid.append({"what": "torque ratio μ(ν)", "why": "the wheel-force balance fitted "
+                        "where the converter is locked is not physical (" + "; ".join(bad)
+                        + f"); grade: {s['sources']['grade']}"})
+            ident["force_balance_rejected"] = dict(zip(ForceBalance.NAMES, model.coef_.tolist()))
+            model = None
     if model is None:
         # MP1000 needs no turbine torque: a unit model keeps the code path, μ is dropped.
         model = ForceBalance(1)

@@ -684,13 +684,25 @@ def _converter(out, docs, assumed, settings, missing, counts, identified, cfg):
     ident = (docs.get("converter") or {}).get("identified") or {}
     folder = out / "maps"
     if ident.get("speed_ratio"):
+        source = ("identified: converter/converter.json (ETC1 SPN 161 / EEC1 SPN 190, engine "
+                  "torque)")
+        if ident.get("torque_ratio") is None:
+            # MP1000 needs no turbine torque; μ does. Without it, the assumed converter's μ at
+            # the measured speed ratios, and the file says so.
+            assumed_curve = read_vtcc(settings.resolve(assumed["converter"]))
+            ident = dict(ident, torque_ratio=np.interp(
+                ident["speed_ratio"], assumed_curve.speed_ratio, assumed_curve.torque_ratio).tolist())
+            missing.append({"what": "converter torque ratio μ(ν)", "why": _why(
+                docs.get("converter"), "converter", "not identified") + "; μ is "
+                + _assumed("converter") + ", MP1000 identified"})
+            source = ("identified MP1000(ν) (converter/converter.json, ETC1 SPN 161 / EEC1 SPN "
+                      "190, engine torque), torque ratio " + _assumed("converter"))
         curve, extra, counts["vtcc"] = converter_curve(ident, int(cfg["converter_stall_fit_bins"]))
         write_vtcc(curve, folder / "converter.vtcc", "busmap: torque converter "
                    "(converter/converter.json); rows added for VECTO's ν range in maps.json")
         identified["files"]["vtcc"] = "maps/converter.vtcc"
         identified["vtcc_extrapolated_speed_ratio"] = curve.speed_ratio[extra].tolist()
-        return curve, "maps/converter.vtcc", ("identified: converter/converter.json (ETC1 "
-                                              "SPN 161 / EEC1 SPN 190, engine torque)")
+        return curve, "maps/converter.vtcc", source
     missing.append({"what": "torque converter (converter.vtcc)",
                     "why": _why(docs.get("converter"), "converter",
                                 "no converter/converter.json")})

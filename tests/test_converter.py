@@ -130,3 +130,28 @@ def test_missing_driveline_is_one_line_error(run, tmp_path):
     r = busmap("converter", run[0] / "aligned.parquet", "--driveline", tmp_path / "none",
                "-o", tmp_path / "c")
     assert r.returncode == 2 and "Traceback" not in r.stderr and "driveline.json" in r.stderr
+
+
+def test_without_pitch_on_hills_mu_is_not_identified_mp1000_is(tmp_path):
+    """No VDS pitch on a hilly route: the locked-phase force balance cannot see the grade and
+    comes out unphysical (negative drag, 1/η < 1). μ(ν) is then not identified (and says
+    why) instead of written from a wrong turbine torque; MP1000 needs no turbine torque and
+    stays within 5 % of the truth; the maps stage completes the .vtcc with the assumed μ."""
+    from simulation.maps import read_vtcc
+
+    for args in (["synth", "-o", tmp_path, "--minutes", 20, "--seed", 3, "--no-log", "--known",
+                  "all", "--omit", "VDS.pitch_deg"],
+                 ["decode", tmp_path / "recording.mcap", "-o", tmp_path / "decoded", "--quiet"],
+                 ["align", tmp_path / "decoded", "-o", tmp_path / "aligned.parquet", "--quiet"],
+                 ["driveline", tmp_path / "aligned.parquet", "-o", tmp_path / "driveline", "--quiet"],
+                 ["converter", tmp_path / "aligned.parquet", "--driveline", tmp_path / "driveline",
+                  "-o", tmp_path / "converter", "--quiet"]):
+        r = busmap(*args)
+        assert r.returncode == 0, r.stderr
+    doc = json.loads((tmp_path / "converter" / "converter.json").read_text())
+    assert doc["status"] == "partial" and doc["identified"]["torque_ratio"] is None
+    why = doc["not_identified"][0]["why"]
+    assert "not physical" in why and "no VDS pitch" in why, why
+    truth = read_vtcc(tmp_path / "truth.vtcc")
+    nu, mp = np.array(doc["identified"]["speed_ratio"]), np.array(doc["identified"]["mp1000_nm"])
+    assert np.max(np.abs(mp / np.interp(nu, truth.speed_ratio, truth.mp1000_nm) - 1)) <= 0.05

@@ -174,9 +174,10 @@ def _check_outputs(case: dict) -> None:
 #: the recorded gears, the mass in the vehicle and the segment masses shrunk to their mean).
 FLOOR = ("the backward re-simulation's own floor: even the truth bus (its maps, driveline, road "
          "load) driving the recorded trace leaves RMSE ~210 g/h on city12, ~400 g/h on artic18")
-BIAS = ("the identified model's own bias on the control: +1.5 % fuel on city12 (gear "
-        "efficiencies assumed 0.96, the truth's 0.95-0.98, and the converter; with both true "
-        "+0.2 %), -0.75 % on artic18 (road load, rotating masses assumed as a 12 m bus's). The "
+BIAS = ("the identified model's own bias on the control: +1.4 % fuel on city12 (gear "
+        "efficiencies assumed 0.96, the truth's 0.95-0.98: +0.7 %; the identified converter "
+        "from 20 min: +0.7 %; with both true +0.02 %), -1.4 % on artic18 (road load, rotating "
+        "masses assumed as a 12 m bus's). The "
         "converter's per-gear force balance (s_g, 1/eta) would tell the efficiencies, but a "
         "hidden load biases it (fan case: 1/eta 1.15 vs 1.075 on the control): not used")
 AIR = ("the synthetic air compressor is 56 g of ~2000-3300 g (1.7-2.8 %): city12 baseline RMSE "
@@ -191,9 +192,6 @@ SHORT_OF_THE_FIGURES = {
                           "GPS-altitude grade's noise costs fuel its descents do not give "
                           "back, on top of " + BIAS,
 }
-#: The city12 control is now short too: with the recorded gears its residual is clean enough
-#: that its own +1.5 % bias is found (a rolling-resistance correction, f 0.008 -> 0.0072, t 5).
-CONTROL_BIAS = "a rolling-resistance correction is added on the control: " + BIAS
 
 
 def _maybe_short(base: str, name: str):
@@ -219,12 +217,6 @@ def test_city12_gap_shrinks_as_the_issue_asks(city12, name):
 
 
 @pytest.mark.slow
-def test_city12_control_names_nothing_hidden(city12):
-    _check_control(city12["control"]["report"], strict=False)
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(reason=CONTROL_BIAS, strict=False)
 def test_city12_control_adds_nothing(city12):
     _check_outputs(city12["control"])
     _check_control(city12["control"]["report"])

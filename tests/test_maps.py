@@ -344,3 +344,32 @@ def test_vtcc_stall_row_follows_the_falling_branch():
     assert held.torque_ratio[0] == pytest.approx(truth[0])
     rising = dict(ident, torque_ratio=(truth[0] + 0.1 * nu).tolist())
     assert converter_curve(rising, 4)[0].torque_ratio[0] == pytest.approx(truth[0] + 0.04)
+
+
+def test_vtcc_without_identified_torque_ratio_takes_the_assumed_one(tmp_path, settings):
+    """converter.json with MP1000 but no μ (the force balance was not physical): the .vtcc
+    keeps the identified MP1000 and takes μ from pipeline.toml's assumed converter, and
+    maps.json and bus.toml say so."""
+    from identification.maps import build_maps
+    from simulation.maps import read_vtcc
+
+    out = make_run_folder(tmp_path / "run")
+    path = out / "converter" / "converter.json"
+    doc = json.loads(path.read_text())
+    doc["identified"]["torque_ratio"] = None
+    doc["status"] = "partial"
+    doc["not_identified"] = [{"what": "torque ratio μ(ν)", "why": "the wheel-force balance "
+                              "fitted where the converter is locked is not physical"}]
+    path.write_text(json.dumps(doc))
+    maps_doc = build_maps(out, settings)
+    curve = read_vtcc(out / "maps" / "converter.vtcc")
+    assumed = read_vtcc(settings.resolve(settings.get("identification.assumed.converter")))
+    nu = np.array(doc["identified"]["speed_ratio"])
+    inside = np.isin(curve.speed_ratio, nu)
+    np.testing.assert_allclose(curve.torque_ratio[inside],
+                               np.interp(curve.speed_ratio[inside], assumed.speed_ratio,
+                                         assumed.torque_ratio))
+    np.testing.assert_allclose(curve.mp1000_nm[inside], doc["identified"]["mp1000_nm"])
+    said = " ".join(m["why"] for m in maps_doc["not_identified"])
+    assert "not physical" in said and "MP1000 identified" in said
+    assert "torque ratio assumed" in (out / "bus.toml").read_text()
