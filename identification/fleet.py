@@ -12,8 +12,9 @@ floating-point noise (docs/fleet.md, "Merge equals whole"). Per file, as Dask ta
 - :func:`fit_vehicle_lag`: one fuel-signal delay per vehicle, fitted to its files'
   concatenated inputs (align.FuelLag.fit_inputs), as ``busmap run`` fits it on the whole.
 - :func:`finish_file` (phase 2): align with that delay on the absolute grid, points of
-  the owned samples (labelled with the halo around them), the owned aligned rows into the
-  dataset. Only a small summary (frames, statuses, fuel lag, where the part is) travels
+  the owned samples (labelled with the halo around them; the points stage's own writer,
+  :func:`identification.points_cli.points_stage`, as ``busmap points --own T0,T1``), the
+  owned aligned rows into the dataset. Only a small summary (frames, statuses, fuel lag, where the part is) travels
   back to the scheduler.
 
 Reduce step, one Dask task per vehicle and per series (:func:`process_group`): the

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -93,7 +94,7 @@ SKIPPED = ["road", "roadload", "fuelmodel"]
 @pytest.fixture(scope="session")
 def config(tmp_path_factory) -> Path:
     """pipeline.toml with ``[fleet] skip_stages`` = SKIPPED and ``[identification] stages``
-    without them (for busmap run), path settings made absolute."""
+    without them (for busmap run), path settings made absolute (the copy is elsewhere)."""
     import tomllib
 
     text = (ROOT / "pipeline.toml").read_text()
@@ -101,7 +102,9 @@ def config(tmp_path_factory) -> Path:
     stages = [s for s in doc["identification"]["stages"] if s not in SKIPPED]
     assert "skip_stages = []" in text
     text = text.replace("skip_stages = []", f"skip_stages = {json.dumps(SKIPPED)}")
-    text = text.replace('dbc = "dbc/j1939.dbc"', f'dbc = "{ROOT / "dbc" / "j1939.dbc"}"')
+    # paths are relative to the settings file: those of the project's files made absolute
+    text = re.sub(r'= "([\w.-]+/[\w./-]+)"',
+                  lambda m: f'= "{ROOT / m[1]}"' if (ROOT / m[1]).exists() else m[0], text)
     path = tmp_path_factory.mktemp("config") / "pipeline.toml"
     path.write_text(text)
     return path, stages

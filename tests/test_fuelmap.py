@@ -101,7 +101,11 @@ def make_case(name, n, t, truth, curves, seed=1) -> dict:
     fuelled = true > 0
     n, t, true = n[fuelled], t[fuelled], true[fuelled]
     meas = measure(true, np.random.default_rng(seed))
-    bins = fm.bin_table(n, t, meas, SPEED_BIN_RPM, TORQUE_BIN_NM, 0.1)
+    # Each bin's fuel as the points stage gives it: a (trimmed) mean of the quantised LFE
+    # samples, not their median, which a long cruise in one quantisation cell biases by up
+    # to half a step (21 g/h).
+    bins = fm.bin_table(n, t, meas, SPEED_BIN_RPM, TORQUE_BIN_NM, 0.1).with_columns(
+        fuel_rate_g_per_h=pl.col("fuel_mean_g_per_h"))
     few = pl.col("n") < MIN_SAMPLES
     bins = bins.with_columns(rejected=few, reason=pl.when(few).then(pl.lit("too_few_samples")))
     return {"name": name, "speed": n, "torque": t, "true": true, "bins": bins,
@@ -183,9 +187,7 @@ def test_accuracy_against_truth_and_baseline(cases, cfg, engine):
     got = fm.error_figures(pred, true)
     assert got["median_abs_pct"] <= MEDIAN_TOL_PCT, got
     assert got["p95_abs_pct"] <= P95_TOL_PCT, got
-    # the naive baseline on the same bin values (medians), griddata linear, at the same points
-    # (bench/bench_fuelmap.py also gives it the bins' means, which the quantised LFE signal
-    # leaves less biased than medians)
+    # the naive baseline on the same bin values (means), griddata linear, at the same points
     base = fm.baseline_predict(used["engine_speed_rpm"], used["torque_nm"],
                                used["fuel_rate_g_per_h"], n, t)
     ok = np.isfinite(base)
@@ -194,8 +196,7 @@ def test_accuracy_against_truth_and_baseline(cases, cfg, engine):
     assert ours["p95_abs_pct"] < naive["p95_abs_pct"], (ours, naive)
     assert ours["rmse_g_per_h"] < naive["rmse_g_per_h"], (ours, naive)
     # the kriging std is a sane error scale: most true errors lie within 3 std (not all: it
-    # leaves out the trend's uncertainty and the quantised signal's median bias; measured
-    # coverage is in bench/bench_fuelmap.py)
+    # leaves out the trend's uncertainty; measured coverage is in bench/bench_fuelmap.py)
     assert np.mean(np.abs(pred - true) <= 3 * std + 1e-9) > 0.8
 
 
