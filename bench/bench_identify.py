@@ -60,16 +60,21 @@ def measured_run(recording: Path, out: Path) -> dict:
 
 def padded(frames: FrameBatch, n_frames: int) -> FrameBatch:
     """The same hour with copies of every frame from other source addresses, interleaved
-    (each copy a few hundred µs after its original), cut to ``n_frames``."""
-    copies = max(int(np.ceil(n_frames / len(frames))) - 1, 0)
-    parts = [frames]
-    for k in range(1, copies + 1):
-        ids = (frames.arbitration_id & np.uint32(0xFFFFFF00)) | np.uint32(FIRST_PADDING_SA + k)
-        parts.append(FrameBatch(frames.timestamp_ns + 211_000 * k, ids, frames.flags,
-                                frames.length, frames.data, frames.bus, frames.buses))
+    (each copy a few hundred µs after its original), ``n_frames`` in all and in time order:
+    the last copy is thinned evenly over the whole hour rather than the hour cut short."""
+    need = max(n_frames - len(frames), 0)
+    parts, k = [frames], 0
+    while need > 0:
+        k += 1
+        take = np.arange(len(frames)) if need >= len(frames) else \
+            np.unique(np.linspace(0, len(frames) - 1, need).astype(np.int64))
+        src = frames.take(take)
+        ids = (src.arbitration_id & np.uint32(0xFFFFFF00)) | np.uint32(FIRST_PADDING_SA + k)
+        parts.append(FrameBatch(src.timestamp_ns + 211_000 * k, ids, src.flags, src.length,
+                                src.data, src.bus, src.buses))
+        need -= len(take)
     both = concat(parts)
-    order = np.argsort(both.timestamp_ns, kind="stable")[:n_frames]
-    return both.take(np.sort(order))
+    return both.take(np.argsort(both.timestamp_ns, kind="stable"))
 
 
 def write(frames: FrameBatch, path: Path) -> None:

@@ -14,8 +14,8 @@ floating-point noise (docs/fleet.md, "Merge equals whole"). Per file, as Dask ta
 - :func:`finish_file` (phase 2): align with that delay on the absolute grid, points of
   the owned samples (labelled with the halo around them; the points stage's own writer,
   :func:`identification.points_cli.points_stage`, as ``busmap points --own T0,T1``), the
-  owned aligned rows into the dataset. Only a small summary (frames, statuses, fuel lag, where the part is) travels
-  back to the scheduler.
+  owned aligned rows into the dataset. Only a small summary (frames, statuses, fuel lag,
+  where the part is) travels back to the scheduler.
 
 Reduce step, one Dask task per vehicle and per series (:func:`process_group`): the
 per-bin sufficient statistics of the group's files are summed (:func:`identification.points.
@@ -28,8 +28,9 @@ so that ``OUT/<vehicle>/`` and ``OUT/series/<name>/`` are run folders
 
 Why those stages read samples and are not reduced to statistics of their own: their fits
 (gear-ratio clusters, full-load envelopes, converter ν bins) belong to their modules; the
-aligned table is 10 Hz whatever the bus's frame rate (≈ 5 MB an hour, a tenth of a real
-bus's MCAP), so reading a bounded share of it per group costs less than one file's decode.
+aligned table is 10 Hz whatever the bus's frame rate (≈ 6 MB an hour, a fifth to a ninth
+of a real bus's MCAP), so reading a bounded share of it per group costs less than one
+file's decode.
 
 Incremental: ``OUT/manifest.json`` holds every file's path, size, mtime, SHA-256, its halo
 and where its part is, and every vehicle's fuel delay; a file whose size and mtime and
@@ -306,7 +307,7 @@ def _extend(part: Path, edges: list[Path]) -> None:
 def fit_vehicle_lag(vehicle: str, members: list[dict], out: str, config: str) -> dict:
     """The fuel-signal delay of a vehicle: align.FuelLag fitted once to the concatenated
     fuel-lag inputs of all its files (what busmap run fits on the concatenation of the
-    files). Reads ~2 MB per recorded hour of parts; returns the aligned.json fuel_lag."""
+    files). Reads ~1.5 MB per recorded hour of parts; returns the aligned.json fuel_lag."""
     import polars as pl
 
     from acquisition.settings import Settings
