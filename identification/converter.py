@@ -337,6 +337,26 @@ def calibrate_unlocked_gears(pts: pl.DataFrame, model: "ForceBalance", cfg: dict
     return done
 
 
+def overrun_points(s: dict, cfg: dict) -> tuple[pl.DataFrame, dict]:
+    """Open-converter samples in gear driven from the wheels: ν above 1 (up to
+    ``max_overrun_speed_ratio``) and the pump torque T_brake − J dω/dt below
+    −``min_pump_torque_nm`` (the turbine drags the engine: decelerating in a low gear before
+    the lockup closes). Only MP1000 = T_pump/(n_pump/1000)² (negative) is read: it needs no
+    turbine torque, so service-brake samples count too (VDI 2153's overrun branch)."""
+    nu, pump = s["nu"], s["pump_instant_nm"]
+    open_ = (s["lock"] == 0) & (s["gear"] >= 1) & (nu > 1.0) & (nu <= cfg["max_overrun_speed_ratio"])
+    tests = [("shifting", ~s["shifting"]), ("lockup_change", ~s["locking"]),
+             ("too_slow", s["v"] >= cfg["min_converter_speed_m_per_s"]),
+             ("low_pump_torque", pump <= -cfg["min_pump_torque_nm"])]
+    kept, counts = open_.copy(), {"overrun_in_gear": int(open_.sum())}
+    for name, ok in tests:
+        counts["rejected_" + name] = int((kept & ~ok).sum())
+        kept &= ok
+    counts["used"] = int(kept.sum())
+    return pl.DataFrame({"speed_ratio": nu[kept], "mp1000_nm": pump[kept] / (s["n_p"][kept] / 1000.0) ** 2,
+                         "torque_ratio": np.full(int(kept.sum()), np.nan)}), counts
+
+
 def bin_points(pts: pl.DataFrame, cfg: dict) -> dict:
     """Per ν bin: median ν, μ and MP1000 medians with IQR and n (bins with ≥ min_bin_samples)."""
     nu = pts["speed_ratio"].to_numpy()
@@ -463,6 +483,12 @@ def _identify(df, meta, driveline, cfg, assumed, out, ident, nid, counts) -> Non
                   "method": "open converter in gear: ν = n_in/n_eng, T_pump = T_brake − J dω/dt, "
                             "T_turbine from the wheel-force balance calibrated where locked; "
                             "medians per ν bin"})
+    over, counts["overrun"] = overrun_points(s, cfg)
+    obinned = bin_points(over, cfg)
+    ident["overrun"] = {"speed_ratio": obinned["speed_ratio"], "mp1000_nm": obinned["mp1000_nm"],
+                        "mp1000_iqr": obinned["mp1000_iqr"], "n": obinned["n"],
+                        "method": "open converter in gear, driven from the wheels (ν > 1): "
+                                  "MP1000 = T_pump/(n/1000)² per ν bin; μ not read"}
     plot(pts, binned, out / "converter.png")
     ident["_plots"] = [{"file": f"{out.name}/converter.png",
                         "title": "Converter torque ratio and MP1000 over speed ratio"}]

@@ -179,7 +179,8 @@ def _willans(torque: np.ndarray, fuel: np.ndarray, at_nm: float) -> float:
     return float(max(fuel[1] + max(slope, 0.0) * (at_nm - torque[1]), 0.0))
 
 
-def converter_curve(converter_identified: dict, stall_fit_bins: int = 0
+def converter_curve(converter_identified: dict, stall_fit_bins: int = 0,
+                    overrun_torque_ratio: float | None = None
                     ) -> tuple[ConverterCurve, np.ndarray, dict]:
     """The ``.vtcc`` table from converter.json ``identified``, completed to VECTO's rule
     (ν from 0 to at least 1).  A missing ν = 0 row takes MP1000 of the first row and μ of
@@ -190,7 +191,9 @@ def converter_curve(converter_identified: dict, stall_fit_bins: int = 0
     stall would understate the torque multiplied at every pull-away (without such a line,
     or with ``stall_fit_bins`` < 2, the first row's μ is held).  A table ending below ν = 1
     gets the coupling point ν = 1, μ = 1, MP1000 = 0 (no slip, no hydrodynamic torque).
-    Returns the curve, "extrapolated" per row and counts."""
+    Overrun rows (ν > 1, ``identified["overrun"]``: MP1000 < 0, the wheels dragging the
+    engine) follow it, with ``overrun_torque_ratio`` as μ (their μ is not read; without it
+    they are left out). Returns the curve, "extrapolated" per row and counts."""
     nu = np.asarray(converter_identified["speed_ratio"], float)
     mu = np.asarray(converter_identified["torque_ratio"], float)
     mp = np.asarray(converter_identified["mp1000_nm"], float)
@@ -218,6 +221,16 @@ def converter_curve(converter_identified: dict, stall_fit_bins: int = 0
     if nu[-1] < 1.0:
         nu, mu, mp = np.r_[nu, 1.0], np.r_[mu, 1.0], np.r_[mp, 0.0]
         extra = np.r_[extra, True]
+    over = converter_identified.get("overrun") or {}
+    o_nu, o_mp = (np.asarray(over.get(k) or [], float) for k in ("speed_ratio", "mp1000_nm"))
+    use = np.isfinite(o_nu) & np.isfinite(o_mp) & (o_nu > nu[-1]) & (o_mp < 0)
+    if overrun_torque_ratio is not None and use.any():
+        order = np.argsort(o_nu[use])
+        nu = np.r_[nu, o_nu[use][order]]
+        mu = np.r_[mu, np.full(int(use.sum()), float(overrun_torque_ratio))]
+        mp = np.r_[mp, o_mp[use][order]]
+        extra = np.r_[extra, np.zeros(int(use.sum()), bool)]
+        counts["overrun_rows"] = int(use.sum())
     counts["rows_added"] = int(extra.sum())
     return ConverterCurve(nu, mu, mp), extra, counts
 
@@ -697,7 +710,10 @@ def _converter(out, docs, assumed, settings, missing, counts, identified, cfg):
                 + _assumed("converter") + ", MP1000 identified"})
             source = ("identified MP1000(ν) (converter/converter.json, ETC1 SPN 161 / EEC1 SPN "
                       "190, engine torque), torque ratio " + _assumed("converter"))
-        curve, extra, counts["vtcc"] = converter_curve(ident, int(cfg["converter_stall_fit_bins"]))
+        overrun_mu = (float(assumed["converter_overrun_torque_ratio"]) if cfg["vtcc_overrun_rows"]
+                      else None)
+        curve, extra, counts["vtcc"] = converter_curve(ident, int(cfg["converter_stall_fit_bins"]),
+                                                       overrun_mu)
         write_vtcc(curve, folder / "converter.vtcc", "busmap: torque converter "
                    "(converter/converter.json); rows added for VECTO's ν range in maps.json")
         identified["files"]["vtcc"] = "maps/converter.vtcc"

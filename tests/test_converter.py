@@ -76,6 +76,18 @@ def test_torque_ratio_rmse(run):
     assert doc["identified"]["unlocked_gears"]["1"]["source"].startswith("coupling plateau")
 
 
+def test_overrun_mp1000_against_the_truth(run):
+    """The overrun branch (ν > 1, the wheels dragging the engine through the open converter,
+    MP1000 < 0): measured 1 bin 14 % off on city12 (23 samples: most of its overrun is in
+    downshifts, left out) and 5 bins within 5 % on artic18 (seed 11)."""
+    _, truth, doc = run
+    over = doc["identified"]["overrun"]
+    nu, mp = np.array(over["speed_ratio"]), np.array(over["mp1000_nm"])
+    assert len(nu) >= 1 and (nu > 1).all() and (mp < 0).all()
+    true = np.interp(nu, truth.speed_ratio, truth.mp1000_nm)
+    assert np.max(np.abs(mp / true - 1)) <= 0.15, (nu, mp, true)
+
+
 def test_coupling_plateau_of_a_known_curve():
     """The plateau level of μ = max(2.4 − 1.6 ν, c) is read back, wherever the knee is."""
     from identification.converter import coupling_plateau

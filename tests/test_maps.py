@@ -373,3 +373,20 @@ def test_vtcc_without_identified_torque_ratio_takes_the_assumed_one(tmp_path, se
     said = " ".join(m["why"] for m in maps_doc["not_identified"])
     assert "not physical" in said and "MP1000 identified" in said
     assert "torque ratio assumed" in (out / "bus.toml").read_text()
+
+
+def test_vtcc_overrun_rows_follow_the_coupling_point():
+    """converter.json's overrun branch (ν > 1, MP1000 < 0) goes after the coupling point
+    ν = 1 (μ 1, MP1000 0) with the given μ; without a μ for it, it is left out."""
+    from identification.maps import converter_curve
+
+    ident = {"speed_ratio": [0.5, 0.7, 0.9], "torque_ratio": [1.5, 1.25, 1.0],
+             "mp1000_nm": [430.0, 390.0, 250.0],
+             "overrun": {"speed_ratio": [1.3, 1.2, 1.25], "mp1000_nm": [-250.0, -150.0, 30.0]}}
+    curve, extra, counts = converter_curve(ident, 2, 0.98)
+    np.testing.assert_allclose(curve.speed_ratio[-3:], [1.0, 1.2, 1.3])
+    np.testing.assert_allclose(curve.mp1000_nm[-3:], [0.0, -150.0, -250.0])  # MP1000 > 0: not overrun
+    np.testing.assert_allclose(curve.torque_ratio[-2:], 0.98)
+    assert counts["overrun_rows"] == 2 and not extra[-1] and extra[-3]
+    without, _, _ = converter_curve(ident, 2, None)
+    assert without.speed_ratio[-1] == 1.0
