@@ -221,12 +221,13 @@ class ForceBalance:
 
 def implausible(model: ForceBalance, bounds: dict) -> list[str]:
     """The coefficients of a fitted force balance outside their physical ranges
-    (``bounds``: name → [low, high] of (1+e)/η, 1/η, f/η, ½ρC_dA/η). A road grade the fit
-    does not see (no VDS pitch on a hilly route) lands in the other terms — negative drag,
-    1/η < 1 — and the turbine torque it would give is not the bus's."""
+    (``bounds``: name → [low, high], of those among (1+e)/η, 1/η, f/η, ½ρC_dA/η it names).
+    A road grade the fit does not see (no VDS pitch on a hilly route) lands in the other
+    terms — 1/η and (1+e)/η below 1, an efficiency above 100 % — and the turbine torque it
+    would give is not the bus's."""
     return [f"{name} = {value:.4g} outside [{bounds[name][0]:g}, {bounds[name][1]:g}]"
             for name, value in zip(ForceBalance.NAMES, model.coef_)
-            if not bounds[name][0] <= value <= bounds[name][1]]
+            if name in bounds and not bounds[name][0] <= value <= bounds[name][1]]
 
 
 def calibrate(s: dict, cfg: dict) -> tuple[ForceBalance | None, dict]:

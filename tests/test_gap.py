@@ -186,11 +186,13 @@ AIR = ("the synthetic air compressor is 56 g of ~2000-3300 g (1.7-2.8 %): city12
        "inertia correction is named first (RMSE 862 -> 683)")
 SHORT_OF_THE_FIGURES = {
     ("city12", "air"): AIR, ("artic18", "air"): AIR,
-    ("city12", "grade"): "RMSE 6.4x smaller, but the cumulative error stops at +1.85 % "
-                         "(1.9x): " + BIAS,
-    ("artic18", "grade"): "RMSE 4.2x smaller, but the cumulative error +2.0 % -> +2.7 %: the "
-                          "GPS-altitude grade's noise costs fuel its descents do not give "
-                          "back, on top of " + BIAS,
+    ("city12", "grade"): "RMSE 6.7x smaller, but the cumulative error +3.27 % -> +1.74 % "
+                         "(1.9x) stops at " + BIAS,
+    ("artic18", "grade"): "RMSE 5.6x smaller, but the cumulative error -0.53 % -> +0.97 %: "
+                          "the GPS-altitude grade's noise costs fuel its descents do not give "
+                          "back; without pitch the locked-phase force balance is not physical, "
+                          "so the converter's mu is the assumed (12 m bus's) one; on top of "
+                          + BIAS,
 }
 
 
