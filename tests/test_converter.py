@@ -31,8 +31,15 @@ def run(request, tmp_path_factory):
     show (the gap workflow's job), not an error of this stage. With them hidden MP1000 is
     off by +4 % (city12) to +20 % (artic18) and μ by 0.05–0.14 (seeds 3, 11)."""
     folder = tmp_path_factory.mktemp(f"conv_{request.param}")
-    for args in (["synth", "-o", folder, "--minutes", 40, "--seed", 11, "--no-log", "--known", "all",
-                  "--bus", REPO / "simulation" / "buses" / f"{request.param}.toml"],
+    doc = chain(folder, "--minutes", 40, "--seed", 11, "--known", "all",
+                "--bus", REPO / "simulation" / "buses" / f"{request.param}.toml")
+    return folder, read_vtcc(folder / "truth.vtcc"), doc
+
+
+def chain(folder: Path, *synth_args) -> dict:
+    """busmap synth (with ``synth_args``) → decode → align → driveline → converter in
+    ``folder``; converter.json."""
+    for args in (["synth", "-o", folder, "--no-log", *synth_args],
                  ["decode", folder / "recording.mcap", "-o", folder / "decoded", "--quiet"],
                  ["align", folder / "decoded", "-o", folder / "aligned.parquet", "--quiet"],
                  ["driveline", folder / "aligned.parquet", "-o", folder / "driveline", "--quiet"],
@@ -40,8 +47,7 @@ def run(request, tmp_path_factory):
                   "-o", folder / "converter", "--quiet"]):
         r = busmap(*args)
         assert r.returncode == 0, r.stderr
-    doc = json.loads((folder / "converter" / "converter.json").read_text())
-    return folder, read_vtcc(folder / "truth.vtcc"), doc
+    return json.loads((folder / "converter" / "converter.json").read_text())
 
 
 def test_common_keys_points_plot(run):
@@ -146,21 +152,10 @@ def test_missing_driveline_is_one_line_error(run, tmp_path):
 
 def test_without_pitch_on_hills_mu_is_not_identified_mp1000_is(tmp_path):
     """No VDS pitch on a hilly route: the locked-phase force balance cannot see the grade and
-    comes out unphysical (negative drag, 1/η < 1). μ(ν) is then not identified (and says
+    comes out unphysical (1/η and (1+e)/η below 1). μ(ν) is then not identified (and says
     why) instead of written from a wrong turbine torque; MP1000 needs no turbine torque and
-    stays within 5 % of the truth; the maps stage completes the .vtcc with the assumed μ."""
-    from simulation.maps import read_vtcc
-
-    for args in (["synth", "-o", tmp_path, "--minutes", 20, "--seed", 3, "--no-log", "--known",
-                  "all", "--omit", "VDS.pitch_deg"],
-                 ["decode", tmp_path / "recording.mcap", "-o", tmp_path / "decoded", "--quiet"],
-                 ["align", tmp_path / "decoded", "-o", tmp_path / "aligned.parquet", "--quiet"],
-                 ["driveline", tmp_path / "aligned.parquet", "-o", tmp_path / "driveline", "--quiet"],
-                 ["converter", tmp_path / "aligned.parquet", "--driveline", tmp_path / "driveline",
-                  "-o", tmp_path / "converter", "--quiet"]):
-        r = busmap(*args)
-        assert r.returncode == 0, r.stderr
-    doc = json.loads((tmp_path / "converter" / "converter.json").read_text())
+    stays within 5 % of the truth (test_maps: the .vtcc then takes the assumed μ)."""
+    doc = chain(tmp_path, "--minutes", 20, "--seed", 3, "--known", "all", "--omit", "VDS.pitch_deg")
     assert doc["status"] == "partial" and doc["identified"]["torque_ratio"] is None
     why = doc["not_identified"][0]["why"]
     assert "not physical" in why and "no VDS pitch" in why, why
