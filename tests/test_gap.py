@@ -180,10 +180,11 @@ BIAS = ("the identified model's own bias on the control: +1.4 % fuel on city12 (
         "masses assumed as a 12 m bus's). The "
         "converter's per-gear force balance (s_g, 1/eta) would tell the efficiencies, but a "
         "hidden load biases it (fan case: 1/eta 1.15 vs 1.075 on the control): not used")
-AIR = ("the synthetic air compressor is 56 g of ~2000-3300 g (1.7-2.8 %): city12 baseline RMSE "
-       "363 g/h, and 2x would need 181 g/h, below " + FLOOR + "; its held-out improvement "
-       "(~20 %, t ~2.4) ties with the A/C's and is not significant; on artic18 a rotating-"
-       "inertia correction is named first (RMSE 862 -> 683)")
+AIR = ("the synthetic air compressor is 1.7-2.8 % of the fuel: city12 baseline RMSE 384 g/h, "
+       "and 2x would need 192 g/h, below " + FLOOR + "; on city12 its held-out improvement "
+       "(24 %, t 2.6) ties with the A/C's (25 %, t 2.7) and is not significant; on artic18 a "
+       "rotating-inertia correction is named first (RMSE 926 -> 735) and the air candidate "
+       "would need 10.6 kW loaded, beyond its 8 kW bound: it takes the assumed road load's bias")
 SHORT_OF_THE_FIGURES = {
     ("city12", "air"): AIR, ("artic18", "air"): AIR,
     ("city12", "grade"): "RMSE 6.7x smaller, but the cumulative error +3.27 % -> +1.74 % "
