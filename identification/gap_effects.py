@@ -190,6 +190,17 @@ def fit_candidate(cand: Candidate, r: np.ndarray, k: int) -> dict:
             "delta_bic": float(delta_bic), "fit": best.X @ best_theta}
 
 
+def _fit_figures(fit: dict, cfg: dict) -> dict:
+    """The held-out and in-sample figures of a candidate fit, as a ranking row and its
+    evidence report them."""
+    cv_t = round(fit["cv_t"], 2) if math.isfinite(fit["cv_t"]) else 999.0
+    return {"cv_improvement_pct": round(fit["cv_improvement_pct"], 2), "cv_t": cv_t,
+            "cv_fold_gain_g2_per_h2": [round(x, 1) for x in fit["cv_fold_gain"]],
+            "in_sample_improvement_pct": round(fit["in_sample_improvement_pct"], 2),
+            "delta_bic": round(fit["delta_bic"], 1),
+            "linearised_fuel_g": round(float(fit["fit"].sum() * cfg["window_s"] / 3600), 1)}
+
+
 def rank_candidates(drive, windows, state, cfg) -> list[dict]:
     """Every candidate the drive allows, fitted and ranked (best held-out improvement first),
     each with ``accepted`` and ``why``."""
@@ -217,25 +228,19 @@ def rank_candidates(drive, windows, state, cfg) -> list[dict]:
         if not _determined(fit):
             reasons.append("not determined: every amplitude's 95 % interval (jackknife over "
                            "the folds) includes 0")
+        figures = _fit_figures(fit, cfg)
         out.append({
             "effect": cand.effect, "form": cand.form, "describe": cand.describe,
             "parameters": _round(fit["parameters"]), "accepted": not reasons,
             "why": "; ".join(reasons) if reasons else "accepted",
             "plausible": ok, "plausibility": why_not if not ok else "within the bounds",
-            "cv_improvement_pct": round(fit["cv_improvement_pct"], 2),
-            "cv_t": round(fit["cv_t"], 2) if math.isfinite(fit["cv_t"]) else 999.0,
-            "delta_bic": round(fit["delta_bic"], 1),
+            **{key: figures[key] for key in ("cv_improvement_pct", "cv_t", "delta_bic")},
             "evidence": {
-                "cv_improvement_pct": round(fit["cv_improvement_pct"], 2),
-                "cv_t": round(fit["cv_t"], 2) if math.isfinite(fit["cv_t"]) else 999.0,
-                "cv_fold_gain_g2_per_h2": [round(x, 1) for x in fit["cv_fold_gain"]],
+                **figures,
                 "cv": f"{k} time blocks" if cand.folds is None else cand.extra.get("cv", "folds"),
-                "in_sample_improvement_pct": round(fit["in_sample_improvement_pct"], 2),
-                "delta_bic": round(fit["delta_bic"], 1),
                 "ci95_half_width": _round(fit["ci95_half_width"]),
                 "variants_searched": len(cand.variants),
-                "plausibility": why_not if not ok else "within the bounds",
-                "linearised_fuel_g": round(float(fit["fit"].sum() * cfg["window_s"] / 3600), 1)},
+                "plausibility": why_not if not ok else "within the bounds"},
             "_fit": fit, "_cand": cand,
         })
     out.sort(key=lambda c: (not c["accepted"], -(c["cv_improvement_pct"] if c["cv_improvement_pct"] is not None else -1e9)))
@@ -367,27 +372,21 @@ def best_pair(ranked: list[dict], r: np.ndarray, k: int, cfg: dict) -> dict | No
     ci = {name: float(h) for name, h in zip(a.linear + b.linear,
                                             fit["ci95_half_width"].values())} \
         if isinstance(fit["ci95_half_width"], dict) else {}
+    figures = _fit_figures(fit, cfg)
     return {
         "effect": lead.effect, "form": lead.form, "describe": lead.describe,
         "parameters": _round(params), "accepted": True,
         "why": f"accepted jointly with {partner.effect} (no single candidate passed)",
         "plausible": True, "plausibility": "within the bounds",
-        "cv_improvement_pct": round(fit["cv_improvement_pct"], 2),
-        "cv_t": round(fit["cv_t"], 2) if math.isfinite(fit["cv_t"]) else 999.0,
-        "delta_bic": round(fit["delta_bic"], 1),
+        **{key: figures[key] for key in ("cv_improvement_pct", "cv_t", "delta_bic")},
         "evidence": {
-            "cv_improvement_pct": round(fit["cv_improvement_pct"], 2),
-            "cv_t": round(fit["cv_t"], 2) if math.isfinite(fit["cv_t"]) else 999.0,
-            "cv_fold_gain_g2_per_h2": [round(x, 1) for x in fit["cv_fold_gain"]],
+            **figures,
             "cv": f"{k} time blocks, fitted jointly with {partner.effect}",
-            "in_sample_improvement_pct": round(fit["in_sample_improvement_pct"], 2),
-            "delta_bic": round(fit["delta_bic"], 1),
             "ci95_half_width": _round({n: ci[n] for n in ci if n in params}),
             "variants_searched": m * m,
             "plausibility": "within the bounds",
             "partner": {"effect": partner.effect, "form": partner.form,
-                        "describe": partner.describe, "parameters": _round(partner_params)},
-            "linearised_fuel_g": round(float(fit["fit"].sum() * cfg["window_s"] / 3600), 1)},
+                        "describe": partner.describe, "parameters": _round(partner_params)}},
     }
 
 
