@@ -68,6 +68,7 @@ CHANNELS = [
     ("barometric_pressure_kpa", "AMB", "barometric_pressure_kpa", 1.0, "lin"),
     ("fan_speed_rpm", "FD", "fan_speed_rpm", 1.0, "lin"),
     ("fan_drive_state", "FD", "fan_drive_state", 1.0, "hold"),
+    ("air_supply_pressure_kpa", "AIR1", "pneumatic_supply_kpa", 1.0, "lin"),
     ("latitude_deg", "VP", "latitude_deg", 1.0, "lin"),
     ("longitude_deg", "VP", "longitude_deg", 1.0, "lin"),
     ("altitude_m", "VDS", "altitude_m", 1.0, "lin"),
@@ -89,7 +90,8 @@ COLUMNS = [
     "lockup_engaged", "shift_in_process", "driveline_engaged", "vehicle_speed_m_per_s",
     "acceleration_m_per_s2", "accelerator_pedal_pct", "brake_pedal_pct", "brake_switch",
     "engine_torque_mode", "coolant_temp_degc", "ambient_air_temp_degc",
-    "barometric_pressure_kpa", "fan_speed_rpm", "fan_drive_state", "vehicle_mass_kg",
+    "barometric_pressure_kpa", "fan_speed_rpm", "fan_drive_state", "air_supply_pressure_kpa",
+    "vehicle_mass_kg",
     "latitude_deg", "longitude_deg", "altitude_m", "pitch_deg", "navigation_speed_m_per_s",
 ]
 

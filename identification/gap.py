@@ -163,6 +163,7 @@ def build_drive(out: Path, cfg: dict, settings, dem: Path | None = None) -> Driv
                          ("ambient_temp_degc", "ambient_air_temp_degc"),
                          ("fan_drive_state", "fan_drive_state"),
                          ("fan_speed_rpm", "fan_speed_rpm"),
+                         ("air_supply_pressure_kpa", "air_supply_pressure_kpa"),
                          ("brake_pedal_pct", "brake_pedal_pct"),
                          ("vehicle_mass_kg", "vehicle_mass_kg")):
         values = _filled(df, column)
@@ -508,7 +509,8 @@ def run_gap(out: Path, settings, *, recording: Path | None = None, dem: Path | N
             before_rmse = state.metrics["fuel_rate_rmse_g_per_h"]
             state, effects = _refit(effects, bus, bus_path, drive, windows, measured_w, cfg,
                                     state, steps, out, progress)
-            if state.metrics["fuel_rate_rmse_g_per_h"] >= before_rmse:
+            if state.metrics["fuel_rate_rmse_g_per_h"] > before_rmse * (
+                    1.0 - cfg["refit_min_improvement_pct"] / 100.0):
                 break
     final_tables = gap_tables.regime_table(drive, windows, state.residual, cfg)
     verdict = gap_tables.verdict(steps, final_tables, state, cfg)
@@ -577,7 +579,7 @@ def _refit(effects, bus, bus_path, drive, windows, measured_w, cfg, state, steps
     steps[-1]["after"] = trial.metrics
     path = out / steps[-1]["bus_file"]
     gap_effects.write_bus_with_effects(bus_path, path, new, out)
-    progress(f"        amplitudes re-fitted together: RMSE "
+    progress(f"        effects re-fitted together: RMSE "
              f"{trial.metrics['fuel_rate_rmse_g_per_h']:7.0f} g/h  cumulative "
              f"{trial.metrics['cumulative_fuel_error_pct']:+6.2f} %")
     return trial, list(bus.effects) + new

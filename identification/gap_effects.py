@@ -498,8 +498,24 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
     else:
         out.append(skipped("aircon_compressor", "no ambient temperature (AMB SPN 171)"))
 
-    # air compressor loaded after braking
-    if all(c in ch for c in ("brake_pedal_pct", "engine_speed_rpm", "time_s")):
+    # air compressor: loaded where the reservoir pressure rises (AIR1 SPN 46) when the bus
+    # sends it, else after braking (a governor whose phase the noisy pedal can only guess)
+    pressure = ch.get("air_supply_pressure_kpa")
+    if pressure is not None and np.isfinite(pressure).sum() >= 2:
+        params = {"ref_rpm": cat["air_ref_rpm"], "pressure_channel": "air_supply_pressure_kpa",
+                  "pressure_window_s": cat["air_pressure_window_s"],
+                  "min_rise_kpa_per_s": cat["air_min_rise_kpa_per_s"]}
+        pre = _air_prepare(dict(ch), **params)
+        if pre[AIR_LOADED_CHANNEL].any():
+            params["default_loaded_share"] = round(float(pre[AIR_LOADED_CHANNEL].mean()), 4)
+            out.append(_air_candidate(lin, ch, cat, [lin.variant(
+                "air_compressor_governor", params, ("loaded_power_w", "unloaded_power_w"),
+                [0.0, 0.0], [inf, cat["air_max_unloaded_power_w"]], channels=pre)], 0,
+                "loaded where the reservoir pressure (AIR1 SPN 46) rises, ∝ n"))
+        else:
+            out.append(skipped("air_compressor", "the reservoir pressure (AIR1 SPN 46) never "
+                                                 "rises: no compressor loads"))
+    elif all(c in ch for c in ("brake_pedal_pct", "engine_speed_rpm", "time_s")):
         air_vars = []
         import itertools
 
@@ -516,22 +532,11 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
             params["default_loaded_share"] = round(float(pre[AIR_LOADED_CHANNEL].mean()), 4)
             air_vars.append(lin.variant("air_compressor_governor", params,
                                         ("loaded_power_w", "unloaded_power_w"),
-                                        [0.0, 0.0], [inf, inf], channels=pre))
+                                        [0.0, 0.0], [inf, cat["air_max_unloaded_power_w"]],
+                                        channels=pre))
         if air_vars:
-            def loaded_share(p):
-                params = {k: p[k] for k in ("use_bar_per_application", "leak_bar_per_s",
-                                            "refill_bar_per_rev", "band_bar",
-                                            "pedal_deadband_pct")}
-                moving_or_idle = ch["engine_speed_rpm"] > 100.0
-                loaded = _air_prepare(dict(ch), **params)[AIR_LOADED_CHANNEL]
-                return float(loaded[moving_or_idle].mean()) if moving_or_idle.any() else 0.0
-            out.append(Candidate("air_compressor", "air_compressor_governor", air_vars, 3,
-                                 _bounds_check([("loaded power (W)",
-                                                 lambda p: p["loaded_power_w"], 0.0,
-                                                 cat["air_max_loaded_power_w"]),
-                                                ("share of the time loaded", loaded_share, 0.0,
-                                                 cat["air_max_loaded_share"])]),
-                                 "loaded after brake use by a governor with hysteresis, ∝ n"))
+            out.append(_air_candidate(lin, ch, cat, air_vars, 3,
+                                      "loaded after brake use by a governor with hysteresis, ∝ n"))
         else:
             out.append(skipped("air_compressor", "the brake use never empties the reservoir "
                                                  "to cut-in on any grid point"))
@@ -650,6 +655,24 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
     return out
 
 
+def _air_candidate(lin: Linearisation, ch: dict, cat: dict, variants: list, grid: int,
+                   describe: str) -> Candidate:
+    """The air compressor's candidate over its variants, judged on its loaded power and the
+    share of the running time it is loaded."""
+    keys = ("use_bar_per_application", "leak_bar_per_s", "refill_bar_per_rev", "band_bar",
+            "pedal_deadband_pct", "pressure_channel", "pressure_window_s", "min_rise_kpa_per_s")
+
+    def loaded_share(p):
+        running = ch["engine_speed_rpm"] > 100.0
+        loaded = _air_prepare(dict(ch), **{k: p[k] for k in keys if k in p})[AIR_LOADED_CHANNEL]
+        return float(loaded[running].mean()) if running.any() else 0.0
+    return Candidate("air_compressor", "air_compressor_governor", variants, grid,
+                     _bounds_check([("loaded power (W)", lambda p: p["loaded_power_w"], 0.0,
+                                     cat["air_max_loaded_power_w"]),
+                                    ("share of the time loaded", loaded_share, 0.0,
+                                     cat["air_max_loaded_share"])]), describe)
+
+
 def grade_candidates(lin: Linearisation, cfg: dict, eta: float, mass: float) -> list:
     """Road grade from the GPS/VDS altitude (VDS SPN 580): smoothed altitude profiles (one
     variant per smoothing length), and the altitude fused with the powertrain's energy
@@ -684,19 +707,15 @@ def grade_candidates(lin: Linearisation, cfg: dict, eta: float, mass: float) -> 
     return [fused, smooth]
 
 
-def fused_grade_fit(lin: Linearisation, r: np.ndarray, k: int, dist: np.ndarray, eta: float,
-                    mass: float, cat: dict) -> dict:
-    """The grade profile over distance intervals of ``grade_profile_step_m`` that best
-    explains both the altitude (bin means within ``gps_altitude_sigma_m``) and the fuel
-    residual (through the linearised road force m g G v / η), with grade changes from one
-    interval to the next within ``grade_change_sigma``: a Gaussian (Tikhonov) least squares
-    on the node altitudes z, G = Δz/Δs (road-grade estimation from the vehicle's energy
-    balance: Sahlholm & Johansson, Control Eng. Practice 18, 2010). Cross-validated with the
-    residual of the held-out blocks left out (the altitude is kept: it is an input)."""
+def _fused_system(lin: Linearisation, dist: np.ndarray, eta: float, mass: float,
+                  cat: dict) -> dict:
+    """The residual-free parts of :func:`fused_grade_fit`'s least squares over the node
+    altitudes z (``grade_profile_step_m`` apart): XD (the windows' fuel per unit node
+    altitude, through the linearised road force m g G v / η), D (grade = D z), and the
+    altitude and smoothness terms A0 z = b0."""
     from scipy import sparse
 
     from identification.gap import altitude_bins, sensor_view
-    from identification.gap_tables import white_noise_level
 
     step = float(cat["grade_profile_step_m"])
     edges, alt, count = altitude_bins(dist, lin.channels["altitude_m"], step)
@@ -716,11 +735,63 @@ def fused_grade_fit(lin: Linearisation, r: np.ndarray, k: int, dist: np.ndarray,
     H = 0.5 * (np.eye(J, J + 1) + np.eye(J, J + 1, 1))[ok]
     y = alt[ok]
     D1 = (np.eye(J - 1, J, 1) - np.eye(J - 1, J)) @ D
-    sr = max(white_noise_level(r), 1e-6)
     sz, sg = float(cat["gps_altitude_sigma_m"]), float(cat["grade_change_sigma"])
-    A0 = H.T @ H / sz ** 2 + D1.T @ D1 / sg ** 2 + 1e-9 * np.eye(J + 1)
-    b0 = H.T @ y / sz ** 2
-    XD = X @ D
+    return {"edges": edges, "XD": X @ D, "D": D, "H": H, "y": y,
+            "A0": H.T @ H / sz ** 2 + D1.T @ D1 / sg ** 2 + 1e-9 * np.eye(J + 1),
+            "b0": H.T @ y / sz ** 2}
+
+
+def refit_grade_profile(effect: Effect, lin: Linearisation, r: np.ndarray, mass: float,
+                        cat: dict) -> Effect:
+    """One Gauss-Newton step of :func:`fused_grade_fit` around the model that has the grade
+    ``effect``: the same altitude and smoothness terms, the fuel residual ``r`` linearised
+    at the re-simulated operating points (where the grade put the engine into fuel cut it
+    no longer tells the grade, where it raised the torque the map's slope is steeper).
+    The profile comes back on the fused intervals with ``grade_mass_kg`` as the bus's mass
+    (a smoothed profile's mass share is folded into its grades)."""
+    from dataclasses import replace
+
+    from identification.gap_tables import white_noise_level
+
+    from identification.gap import drive_distance_m
+
+    p = effect.parameters
+    eta = float(p["efficiency"])
+    dist = drive_distance_m(lin.channels["time_s"], lin.channels["vehicle_speed_m_per_s"])
+    fs = _fused_system(lin, dist, eta, mass, cat)
+    edges, D, H, y = fs["edges"], fs["D"], fs["H"], fs["y"]
+    centre = 0.5 * (edges[1:] + edges[:-1])
+    g0 = np.interp(centre, p["grade_distance_m"], p["grade_profile"]) \
+        * float(p.get("grade_mass_kg", mass)) / mass
+    step = float(edges[1] - edges[0])
+    z0 = np.concatenate(([0.0], np.cumsum(g0 * step)))
+    z0 += float(np.mean(y - H @ z0)) if y.size else 0.0
+    sr = max(white_noise_level(r), 1e-6)
+    XD = fs["XD"]
+    z = np.linalg.solve(fs["A0"] + XD.T @ XD / sr ** 2,
+                        fs["b0"] + XD.T @ (r + XD @ z0) / sr ** 2)
+    grade = D @ z
+    return replace(effect, parameters={**p, "grade_mass_kg": mass,
+                                       "grade_distance_m": [round(float(x), 2) for x in centre],
+                                       "grade_profile": [round(float(x), 5) for x in grade]})
+
+
+def fused_grade_fit(lin: Linearisation, r: np.ndarray, k: int, dist: np.ndarray, eta: float,
+                    mass: float, cat: dict) -> dict:
+    """The grade profile over distance intervals of ``grade_profile_step_m`` that best
+    explains both the altitude (bin means within ``gps_altitude_sigma_m``) and the fuel
+    residual (through the linearised road force m g G v / η), with grade changes from one
+    interval to the next within ``grade_change_sigma``: a Gaussian (Tikhonov) least squares
+    on the node altitudes z, G = Δz/Δs (road-grade estimation from the vehicle's energy
+    balance: Sahlholm & Johansson, Control Eng. Practice 18, 2010). Cross-validated with the
+    residual of the held-out blocks left out (the altitude is kept: it is an input)."""
+    from identification.gap_tables import white_noise_level
+
+    fs = _fused_system(lin, dist, eta, mass, cat)
+    XD, D = fs["XD"], fs["D"]
+    sr = max(white_noise_level(r), 1e-6)
+    A0, b0 = fs["A0"], fs["b0"]
+    edges = fs["edges"]
     # The grade is a profile over distance: held-out chunks of 10 s interleaved along the
     # route (the smoothness prior carries the neighbours' information, not the chunk's own).
     folds = interleaved_folds(lin.windows, lin.drive, k, lin.cfg["window_s"])
@@ -905,9 +976,13 @@ def refit_amplitudes(effects: list[Effect], drive, windows, state, cfg) -> list[
     from dataclasses import replace
 
     lin = Linearisation(drive, windows, state, cfg)
+    effects = [refit_grade_profile(e, lin, state.residual, state.bus.road.mass_kg,
+                                   cfg["catalogue"]) if _is_profile(e) else e for e in effects]
     cols, index, lo = [], [], []
     for j, e in enumerate(effects):
         for name, nonneg in AMPLITUDES.get(e.form, {}).items():
+            if name == "grade_mass_kg" and _is_profile(e):
+                continue  # its profile was re-fitted instead
             value = e.parameters.get(name)
             if isinstance(value, (list, tuple)):  # one amplitude per segment
                 for i in range(len(value)):
@@ -937,6 +1012,11 @@ def refit_amplitudes(effects: list[Effect], drive, windows, state, cfg) -> list[
             value = [float(f"{x + d:.6g}") if k == i else x for k, x in enumerate(value)]
         out[j] = replace(out[j], parameters={**out[j].parameters, name: value})
     return out
+
+
+def _is_profile(e: Effect) -> bool:
+    """A road grade over distance (the gap's road_grade), re-fitted as a profile."""
+    return e.form == "road_force" and len(e.parameters.get("grade_profile", ())) > 0
 
 
 def _zeroed(e: Effect) -> dict:

@@ -265,14 +265,50 @@ def air_governor_loaded(time_s, engine_speed_rpm, brake_pedal_pct, *, use_bar_pe
     return loaded
 
 
-def _air_prepare(channels, *, use_bar_per_application, leak_bar_per_s, refill_bar_per_rev,
-                 band_bar, pedal_deadband_pct=0.0, brake_channel="brake_pedal_pct",
-                 speed_channel="engine_speed_rpm", time_channel="time_s", **_):
+def air_loaded_from_pressure(time_s, pressure_kpa, *, window_s: float,
+                             min_rise_kpa_per_s: float) -> np.ndarray:
+    """1 where the air reservoir's pressure (AIR1 SPN 46, kPa) rises: only a loaded
+    compressor raises it (brake applications, doors, suspension and leaks only draw air;
+    Bosch, *Automotive Handbook*, 9th ed., compressed-air brakes). The rise is the
+    least-squares slope over a centred ``window_s`` (the signal's 8 kPa resolution at 1 s
+    averaged out) against ``min_rise_kpa_per_s``; samples without a pressure count as
+    unloaded."""
+    t = np.asarray(time_s, float)
+    p = np.asarray(pressure_kpa, float)
+    ok = np.isfinite(p)
+    if ok.sum() < 2:
+        return np.zeros(t.size)
+    p = np.interp(t, t[ok], p[ok])
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    h = max(1, int(round(window_s / dt / 2)))
+    k = np.arange(-h, h + 1, dtype=float)
+    kernel = k[::-1] / (float(k @ k) * dt)  # least-squares slope of a centred window
+    padded = np.pad(p, h, mode="edge")
+    slope = np.convolve(padded, kernel, mode="valid")
+    return (slope >= float(min_rise_kpa_per_s)).astype(float)
+
+
+def _air_prepare(channels, *, use_bar_per_application=None, leak_bar_per_s=None,
+                 refill_bar_per_rev=None, band_bar=None, pedal_deadband_pct=0.0,
+                 brake_channel="brake_pedal_pct", speed_channel="engine_speed_rpm",
+                 time_channel="time_s", pressure_channel=None, pressure_window_s=6.0,
+                 min_rise_kpa_per_s=1.5, **_):
     if AIR_LOADED_CHANNEL in channels:
         return channels
+    if pressure_channel is not None and pressure_channel in channels \
+            and time_channel in channels:
+        out = dict(channels)
+        out[AIR_LOADED_CHANNEL] = air_loaded_from_pressure(
+            channels[time_channel], channels[pressure_channel], window_s=pressure_window_s,
+            min_rise_kpa_per_s=min_rise_kpa_per_s)
+        return out
+    governor = (use_bar_per_application, leak_bar_per_s, refill_bar_per_rev, band_bar)
     need = [c for c in (time_channel, speed_channel, brake_channel) if c not in channels]
-    if need and _.get("default_loaded_share") is not None:
+    if (need or None in governor) and _.get("default_loaded_share") is not None:
         return channels  # a cycle without brake use: the share loaded on the fitted drive
+    if None in governor:
+        raise BusmapError(f"the cycle has no channel {pressure_channel!r} and the air "
+                          "compressor effect no governor parameters (nor a default share)")
     if need:
         raise BusmapError(f"the cycle has no channel(s) {', '.join(need)} (the air compressor "
                           "effect needs them)")
@@ -286,14 +322,13 @@ def _air_prepare(channels, *, use_bar_per_application, leak_bar_per_s, refill_ba
 
 
 def air_compressor_power_w(engine_speed_rpm, channels=None, *, loaded_power_w, ref_rpm,
-                           use_bar_per_application, leak_bar_per_s, refill_bar_per_rev,
-                           band_bar, unloaded_power_w=0.0, pedal_deadband_pct=0.0,
-                           default_loaded_share=None, brake_channel="brake_pedal_pct",
-                           speed_channel="engine_speed_rpm", time_channel="time_s"
+                           unloaded_power_w=0.0, default_loaded_share=None, **_
                            ) -> np.ndarray:
-    """An air compressor loaded after brake use (:func:`air_governor_loaded`): loaded
-    ``loaded_power_w``, unloaded ``unloaded_power_w``, both at ``ref_rpm`` and ∝ engine speed
-    (delivery ∝ speed at a fixed displacement). W."""
+    """An air compressor loaded where the reservoir pressure rises (``pressure_channel``,
+    :func:`air_loaded_from_pressure`) or, without it, after brake use
+    (:func:`air_governor_loaded`; its parameters are consumed by the form's prepare step):
+    loaded ``loaded_power_w``, unloaded ``unloaded_power_w``, both at ``ref_rpm`` and ∝ engine
+    speed (delivery ∝ speed at a fixed displacement). W."""
     n = np.asarray(engine_speed_rpm, float)
     if channels is not None and AIR_LOADED_CHANNEL in channels:
         loaded = _channel(channels, AIR_LOADED_CHANNEL, n)
@@ -405,10 +440,12 @@ register_form("aircon_cycling", aircon_cycling_power_w,
               optional=("period_s", "phase_s", "ambient_channel", "time_channel"),
               check=_check_table(("duty_ambient_degc", "duty")))
 register_form("air_compressor_governor", air_compressor_power_w,
-              required=("loaded_power_w", "ref_rpm", "use_bar_per_application",
-                        "leak_bar_per_s", "refill_bar_per_rev", "band_bar"),
-              optional=("unloaded_power_w", "pedal_deadband_pct", "default_loaded_share",
-                        "brake_channel", "speed_channel", "time_channel"),
+              required=("loaded_power_w", "ref_rpm"),
+              optional=("use_bar_per_application", "leak_bar_per_s", "refill_bar_per_rev",
+                        "band_bar", "unloaded_power_w", "pedal_deadband_pct",
+                        "default_loaded_share", "brake_channel", "speed_channel",
+                        "time_channel", "pressure_channel", "pressure_window_s",
+                        "min_rise_kpa_per_s"),
               prepare=_air_prepare)
 register_form("gated_power", gated_power_w, required=("power_w", "channel"),
               optional=("low", "high"))

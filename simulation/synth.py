@@ -51,6 +51,7 @@ SCHEDULE = (
     ("LFE", "engine_sa"), ("CCVS", "cab_sa"), ("ETC2", "transmission_sa"),
     ("EBC1", "brakes_sa"), ("EEC3", "engine_sa"), ("AMB", "engine_sa"), ("ET1", "engine_sa"),
     ("FD", "engine_sa"), ("VW", "body_sa"), ("VP", "navigation_sa"), ("VDS", "navigation_sa"),
+    ("AIR1", "brakes_sa"),
 )
 #: Messages ``omit`` may leave out: the periodic ones and EC1 (its BAM).
 OMITTABLE = tuple(m for m, _ in SCHEDULE) + ("EC1",)
@@ -423,6 +424,12 @@ def message_values(name: str, t: np.ndarray, s: _Sampler, bus, route: Route, ctx
         return {"fan_speed_pct": speed / fan.rated_fan_speed_rpm * 100.0,
                 "raw:fan_drive_state": np.where(engaged, FAN_ON_COOLING, FAN_OFF).astype(np.uint64),
                 "fan_speed_rpm": speed}
+    if name == "AIR1":
+        # The reservoir the compressor fills feeds both service-brake circuits (through the
+        # four-circuit protection valve): one pressure, SPN 46 / 1087 / 1088.
+        p = s.lin("air_reservoir_gauge_kpa", t)
+        return {"pneumatic_supply_kpa": p, "brake_circuit1_air_kpa": p,
+                "brake_circuit2_air_kpa": p}
     if name == "VP":
         return {"latitude_deg": ctx["gps"]["latitude_deg"], "longitude_deg": ctx["gps"]["longitude_deg"]}
     if name == "VDS":

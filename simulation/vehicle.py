@@ -359,7 +359,7 @@ def _forward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
              "grade_force_n", "acceleration_m_per_s2", "alternator_power_w", "fan_power_w",
              "aircon_power_w", "air_compressor_power_w", "steering_power_w", "fan_engaged",
              "aircon_engaged", "fan_speed_rpm", "coolant_temp_degc", "full_load_torque_nm",
-             "driver_demand_indicated_torque_nm")
+             "driver_demand_indicated_torque_nm", "air_reservoir_gauge_kpa")
     cols = {k: [0.0] * steps for k in names}
     c_v, c_ped, c_brk, c_gear, c_lock, c_n = (cols[k] for k in names[:6])
     c_ti, c_tf, c_ta, c_tk, c_tp, c_tj = (cols[k] for k in names[6:12])
@@ -367,6 +367,7 @@ def _forward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
     c_fw, c_fb, c_fr, c_fa, c_fg, c_acc = (cols[k] for k in names[18:24])
     c_alt, c_fan, c_ac, c_air, c_st = (cols[k] for k in names[24:29])
     c_fe, c_ace, c_nf, c_cool, c_tfl, c_dd = (cols[k] for k in names[29:35])
+    c_pres = cols["air_reservoir_gauge_kpa"]
 
     v = target[0]
     n_prev = n_last = idle  # the engine's state, and the last row's operating speed
@@ -509,6 +510,7 @@ def _forward(bus: BusParameters, cycle: Cycle, on: frozenset[str], seed,
         c_alt[i], c_fan[i], c_ac[i], c_air[i], c_st[i] = p_alt, p_fan, p_ac, p_air, p_st
         c_fe[i], c_ace[i], c_nf[i] = aux.fan_engaged, aux.aircon_on, aux.fan_speed_rpm
         c_cool[i] = aux.cooling.coolant_k - 273.15
+        c_pres[i] = aux.air.reservoir_gauge_pa / 1000.0
         c_tfl[i] = _lin(n_fl, tab.t_full, n_row)
         c_dd[i] = pedal * t_imax
         v, n_prev, n_last = v_new, n, n_row
@@ -630,7 +632,7 @@ def _backward_loop(bus, tab, cycle, on, seed, demand, n_out, gear, lock, pt, t_o
     t_imax = np.interp(n, fl_n, tab.t_ind_max)
     known = bus.auxiliaries.known
     out = {k: np.zeros(steps) for k in ("alt", "fan", "ac", "air", "st", "t_aux", "t_known",
-                                         "t_i", "cool", "nf")}
+                                         "t_i", "cool", "nf", "pres")}
     fan_on = np.zeros(steps, bool)
     ac_on = np.zeros(steps, bool)
     unmet = 0
@@ -661,6 +663,7 @@ def _backward_loop(bus, tab, cycle, on, seed, demand, n_out, gear, lock, pt, t_o
         out["t_i"][i] = t_i
         out["cool"][i] = aux.cooling.coolant_k - 273.15
         out["nf"][i] = aux.fan_speed_rpm
+        out["pres"][i] = aux.air.reservoir_gauge_pa / 1000.0
         fan_on[i], ac_on[i] = aux.fan_engaged, aux.aircon_on
     # What the powertrain delivers once the engine limits are applied: with the lockup
     # closed the pump torque gives way (the brakes take the rest); with it open (or in
@@ -706,6 +709,7 @@ def _backward_loop(bus, tab, cycle, on, seed, demand, n_out, gear, lock, pt, t_o
         "fan_power_w": out["fan"], "aircon_power_w": out["ac"],
         "air_compressor_power_w": out["air"], "steering_power_w": out["st"],
         "fan_engaged": fan_on, "aircon_engaged": ac_on, "fan_speed_rpm": out["nf"],
+        "air_reservoir_gauge_kpa": out["pres"],
         "coolant_temp_degc": out["cool"], "full_load_torque_nm": tfl,
         "driver_demand_indicated_torque_nm": out["t_i"],
         **{f"{k}_power_w": np.asarray(v) for k, v in aux.data_cols.items()},
@@ -774,7 +778,7 @@ def _finish(bus: BusParameters, cycle: Cycle, cols: dict, stats: dict, mode: str
         **{k: c[k] for k in ("pump_torque_nm", "engine_inertia_torque_nm", "turbine_torque_nm",
                              "gearbox_output_torque_nm", "rolling_force_n", "aero_force_n",
                              "grade_force_n", "fan_speed_rpm", "full_load_torque_nm",
-                             "driver_demand_indicated_torque_nm")},
+                             "driver_demand_indicated_torque_nm", "air_reservoir_gauge_kpa")},
         "fuel_map_extrapolated": outside,
         **{f"{e.name}_power_w": c[f"{e.name}_power_w"] for e in bus.effects if e.name in on},
     }

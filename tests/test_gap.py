@@ -27,6 +27,13 @@ MINUTES = 20
 
 ALL_AUX = {"alternator", "fan", "aircon", "air_compressor", "steering"}
 
+#: The grade case's route: [synth.route] hills of 20 m over 2 km and 8 m over 1.1 km (grades
+#: to ~8 %, a hilly city's). On the shipped route's gentler hills (10 m over 2 km) the climbs
+#: and descents of the loop nearly cancel in the cumulative fuel (artic18's baseline is
+#: -0.5 %), so a 5x shrink there would measure the model's own bias, not the grade; that
+#: route is the ``grade_gentle`` case (named first, RMSE 2x, the grade against the truth).
+HILLY = [[20.0, 2000.0, 30.0], [8.0, 1100.0, 115.0], [1.5, 700.0, 200.0]]
+
 #: name -> (truth bus, changes, hidden (left out of --known), --omit, --passengers, expected)
 CASES = {
     "control": ({}, set(), None, 0, []),
@@ -36,7 +43,11 @@ CASES = {
     "air": ({"air": {"displacement_m3": 700e-6, "brake_chamber_m3": 0.012,
                      "other_use_kg_per_s": 1.5e-3}},
             {"air_compressor"}, None, 0, ["air_compressor"]),
-    "grade": ({}, set(), "VDS.pitch_deg", 0, ["road_grade"]),
+    "air_without_air1": ({"air": {"displacement_m3": 700e-6, "brake_chamber_m3": 0.012,
+                                  "other_use_kg_per_s": 1.5e-3}},
+                         {"air_compressor"}, "AIR1", 0, ["air_compressor"]),
+    "grade": ({"route_hills": HILLY}, set(), "VDS.pitch_deg", 0, ["road_grade"]),
+    "grade_gentle": ({}, set(), "VDS.pitch_deg", 0, ["road_grade"]),
     "mass": ({}, set(), "VW", 90, ["passenger_mass", "vehicle_mass"]),
     "fan_aircon": ({"ambient": 30.0, "fan": {"on_k": 361.15, "off_k": 357.15,
                                              "drive_ratio": 1.7}},
@@ -74,7 +85,15 @@ def make_case(root: Path, base: str, name: str) -> dict:
     bus = truth_bus(base, folder / "truth_bus.toml", changes)
     extra = [e for e in ("pto",) if "pto_w" in changes]
     known = ",".join(sorted((ALL_AUX | set(extra)) - hidden))
-    synth = [*BUSMAP, "synth", "-o", str(folder / "rec"), "--bus", str(bus), "--known", known,
+    config = []
+    if "route_hills" in changes:  # another route: a pipeline.toml for busmap synth only
+        text = (REPO / "pipeline.toml").read_text(encoding="utf-8")
+        text, n = re.subn(r"(?m)^hills = .*$", f"hills = {changes['route_hills']}", text)
+        assert n == 1
+        (folder / "pipeline.toml").write_text(text, encoding="utf-8")
+        config = ["--config", str(folder / "pipeline.toml")]
+    synth = [*BUSMAP, *config, "synth", "-o", str(folder / "rec"), "--bus", str(bus),
+             "--known", known,
              "--seed", "11", "--minutes", str(MINUTES), "--no-log",
              "--passengers", str(passengers)]
     if omit:
@@ -172,28 +191,17 @@ def _check_outputs(case: dict) -> None:
 
 #: Where the issue's 5×/2× figures are not reached, and why (measured on these cases, with
 #: the recorded gears, the mass in the vehicle and the segment masses shrunk to their mean).
-FLOOR = ("the backward re-simulation's own floor: even the truth bus (its maps, driveline, road "
-         "load) driving the recorded trace leaves RMSE ~210 g/h on city12, ~400 g/h on artic18")
-BIAS = ("the identified model's own bias on the control: +1.4 % fuel on city12 (gear "
-        "efficiencies assumed 0.96, the truth's 0.95-0.98: +0.7 %; the identified converter "
-        "from 20 min: +0.7 %; with both true +0.02 %), -1.4 % on artic18 (road load, rotating "
-        "masses assumed as a 12 m bus's). The "
-        "converter's per-gear force balance (s_g, 1/eta) would tell the efficiencies, but a "
-        "hidden load biases it (fan case: 1/eta 1.15 vs 1.075 on the control): not used")
-AIR = ("the synthetic air compressor is 1.7-2.8 % of the fuel: city12 baseline RMSE 384 g/h, "
-       "and 2x would need 192 g/h, below " + FLOOR + "; on city12 its held-out improvement "
-       "(24 %, t 2.6) ties with the A/C's (25 %, t 2.7) and is not significant; on artic18 a "
-       "rotating-inertia correction is named first (RMSE 926 -> 735) and the air candidate "
-       "would need 10.6 kW loaded, beyond its 8 kW bound: it takes the assumed road load's bias")
+AIR = ("the air compressor is named first and takes all it can: its held-out improvement is "
+       "46 % on both buses (the share loaded from AIR1's pressure 0.240 vs the truth's 0.244), "
+       "but the synthetic compressor is only 1.7-2.8 % of the fuel, so the RMSE stops at the "
+       "model's own floor, the control's: city12 384 -> 281 g/h (control 282), artic18 926 -> "
+       "673 (control 659); 2x would need 192 / 463 g/h. The cumulative error stops at the "
+       "model's bias on the control (+1.4 % city12 from gear efficiencies assumed 0.96 and the "
+       "converter identified from 20 min; -1.4 % artic18 from the road load and rotating masses "
+       "assumed as a 12 m bus's, which artic18's fitted loaded power, 10.6 kW vs the truth's "
+       "6.1, takes in): -1.60 -> +0.49 %, -3.27 -> +1.16 %")
 SHORT_OF_THE_FIGURES = {
     ("city12", "air"): AIR, ("artic18", "air"): AIR,
-    ("city12", "grade"): "RMSE 6.7x smaller, but the cumulative error +3.27 % -> +1.74 % "
-                         "(1.9x) stops at " + BIAS,
-    ("artic18", "grade"): "RMSE 5.6x smaller, but the cumulative error -0.53 % -> +0.97 %: "
-                          "the GPS-altitude grade's noise costs fuel its descents do not give "
-                          "back; without pitch the locked-phase force balance is not physical, "
-                          "so the converter's mu is the assumed (12 m bus's) one; on top of "
-                          + BIAS,
 }
 
 
@@ -203,9 +211,7 @@ def _maybe_short(base: str, name: str):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["fan", "aircon", "grade", "mass",
-                                  pytest.param("air", marks=pytest.mark.xfail(
-                                      reason=AIR, strict=False))])
+@pytest.mark.parametrize("name", ["fan", "aircon", "grade", "mass", "air"])
 def test_city12_hidden_effect_named_first(city12, name):
     case = city12[name]
     _check_outputs(case)
@@ -217,6 +223,71 @@ def test_city12_hidden_effect_named_first(city12, name):
                                   for n in ("fan", "aircon", "grade", "mass", "air")])
 def test_city12_gap_shrinks_as_the_issue_asks(city12, name):
     _check_shrink(city12[name]["report"])
+
+
+def _check_grade_against_truth(case: dict) -> None:
+    """The fitted road grade is the road's: over the distance of the truth trace it follows
+    the truth bus's grade (correlation ≥ 0.8, error RMS ≤ 0.6 × the grade's own RMS; measured
+    0.86-0.94 and 0.35-0.52 from the GPS altitude's 3 m error)."""
+    import tomllib
+
+    import polars as pl
+
+    bus = tomllib.loads((case["folder"] / "out" / "bus_gap.toml").read_text(encoding="utf-8"))
+    p = next(e["parameters"] for e in bus["effects"] if e["name"] == "gap_road_grade")
+    truth = pl.read_parquet(case["folder"] / "rec" / "truth_trace.parquet")
+    g_true = truth["road_grade"].to_numpy()
+    from simulation.bus import load_bus
+
+    mass_kg = load_bus(case["folder"] / "out" / case["report"]["baseline_bus"]["file"]).road.mass_kg
+    g_fit = np.interp(truth["distance_m"].to_numpy(), p["grade_distance_m"],
+                      p["grade_profile"]) * p["grade_mass_kg"] / mass_kg
+    assert np.corrcoef(g_fit, g_true)[0, 1] >= 0.8
+    assert np.sqrt(np.mean((g_fit - g_true) ** 2)) <= 0.6 * np.sqrt(np.mean(g_true ** 2))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("base", ["city12", "artic18"])
+def test_grade_is_the_roads(city12, artic18, base):
+    cases = {"city12": city12, "artic18": artic18}[base]
+    for name in ("grade", "grade_gentle"):
+        _check_grade_against_truth(cases[name])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("base", ["city12", "artic18"])
+def test_air_compressor_loaded_when_the_truth_was(city12, artic18, base):
+    """The share of the time the named air compressor is loaded (from AIR1's pressure) is
+    the truth bus's within 0.02 (measured 0.240 vs 0.244, 0.217 vs 0.224)."""
+    import polars as pl
+
+    case = {"city12": city12, "artic18": artic18}[base]["air"]
+    step = next(s for s in case["report"]["steps"] if s["effect"] == "air_compressor")
+    truth = pl.read_parquet(case["folder"] / "rec" / "truth_trace.parquet")
+    power = truth["air_compressor_power_w"].to_numpy()
+    running = truth["engine_speed_rpm"].to_numpy() > 100.0
+    unloaded_max = 2.0 * truth["engine_speed_rpm"].to_numpy() / 1500.0 * 400.0  # W
+    share_true = float(np.mean(power[running] > unloaded_max[running]))
+    assert abs(step["parameters"]["default_loaded_share"] - share_true) <= 0.02
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("base", ["city12", "artic18"])
+def test_air_without_its_pressure_names_nothing_false(city12, artic18, base):
+    """Without AIR1 the compressor's loaded periods are told only by a governor driven by
+    the noisy brake pedal, whose phase drifts: it may stay unnamed, but no other hidden
+    effect is named in its place (corrections of assumed values may be)."""
+    report = {"city12": city12, "artic18": artic18}[base]["air_without_air1"]["report"]
+    names = {s["effect"] for s in report["steps"]}
+    assert not names & (AUXILIARY_EFFECTS - {"air_compressor"}), names
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("base", ["city12", "artic18"])
+def test_gentle_hills_grade_named_first(city12, artic18, base):
+    report = {"city12": city12, "artic18": artic18}[base]["grade_gentle"]["report"]
+    _check_named_first(report, CASES["grade_gentle"][4])
+    assert report["final"]["fuel_rate_rmse_g_per_h"] * 2 <= report["baseline"]["fuel_rate_rmse_g_per_h"]
 
 
 @pytest.mark.slow
@@ -236,9 +307,7 @@ def test_city12_effect_outside_catalogue(city12):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["fan", "aircon", "grade", "mass",
-                                  pytest.param("air", marks=pytest.mark.xfail(
-                                      reason=AIR, strict=False))])
+@pytest.mark.parametrize("name", ["fan", "aircon", "grade", "mass", "air"])
 def test_artic18_hidden_effect_named_first(artic18, name):
     _check_named_first(artic18[name]["report"], CASES[name][4])
 
@@ -297,6 +366,23 @@ def test_air_governor_loads_after_braking():
     first = np.flatnonzero(loaded)[0]
     assert 60.0 <= t[first] <= 60.5  # applications at 20, 40, 60 s (t = 0 is no rise): 1.5 bar
     assert 0.1 < loaded.mean() < 0.9  # refills, unloads, loads again
+
+
+def test_air_loaded_where_the_reservoir_pressure_rises():
+    """AIR1 SPN 46 as a bus sends it (1 s, 8 kPa steps, aligned onto 0.1 s): the compressor
+    is loaded exactly where it fills; a brake application's drop is no loading."""
+    from simulation.effects import air_loaded_from_pressure
+
+    t = np.arange(0.0, 300.0, 0.1)
+    loaded = ((t >= 50.0) & (t < 70.0)) | ((t >= 150.0) & (t < 175.0))
+    rate = np.where(loaded, 6.0, -1.6)  # kPa/s: filling at idle vs doors and leaks
+    p = 1000.0 + np.cumsum(rate) * 0.1 - 30.0 * (t >= 110.0)  # a brake application at 110 s
+    sent = np.arange(0.0, 300.0, 1.0)
+    p_sent = np.floor(np.interp(sent, t, p) / 8.0) * 8.0
+    got = air_loaded_from_pressure(t, np.interp(t, sent, p_sent), window_s=6.0,
+                                   min_rise_kpa_per_s=1.5)
+    assert np.mean(got == loaded) >= 0.97
+    assert not got[(t > 100.0) & (t < 120.0)].any()
 
 
 def test_candidate_fit_recovers_a_known_amplitude():
