@@ -214,6 +214,8 @@ def rank_candidates(drive, windows, state, cfg) -> list[dict]:
             continue
         fit = cand.custom(r, k) if cand.custom is not None else fit_candidate(cand, r, k)
         ok, why_not = cand.plausible(fit["parameters"])
+        miss = 1.0 if ok or not hasattr(cand.plausible, "miss") \
+            else cand.plausible.miss(fit["parameters"])
         reasons = []
         if fit["cv_improvement_pct"] < cfg["min_cv_improvement_pct"]:
             reasons.append(f"held-out improvement {fit['cv_improvement_pct']:.1f} % < "
@@ -241,7 +243,7 @@ def rank_candidates(drive, windows, state, cfg) -> list[dict]:
                 "ci95_half_width": _round(fit["ci95_half_width"]),
                 "variants_searched": len(cand.variants),
                 "plausibility": why_not if not ok else "within the bounds"},
-            "_fit": fit, "_cand": cand,
+            "_fit": fit, "_cand": cand, "_miss": miss,
         })
     out.sort(key=lambda c: (not c["accepted"], -(c["cv_improvement_pct"] if c["cv_improvement_pct"] is not None else -1e9)))
     # Pairs only when something strong was there but no single candidate could take it
@@ -260,8 +262,11 @@ def _reject_proxies(ranked: list[dict], cfg: dict) -> None:
     """An accepted candidate is a proxy (rejected) when a candidate rejected as implausible
     or not significant explains clearly more of the held-out residual (``proxy_ratio``
     times its improvement): then the residual's structure is something else (a 7 kW
-    constant load is not an air compressor loaded most of the time plus an idle offset)."""
-    rejected = [c for c in ranked if not c["accepted"] and c["cv_improvement_pct"] is not None]
+    constant load is not an air compressor loaded most of the time plus an idle offset).
+    An implausible one counts only when it misses its bounds by at most ``proxy_max_miss``
+    times (a 7 kW alternator, not a 115 kW A/C compressor: that is no effect at all)."""
+    rejected = [c for c in ranked if not c["accepted"] and c["cv_improvement_pct"] is not None
+                and c.get("_miss", 1.0) <= cfg["proxy_max_miss"]]
     for c in ranked:
         if not c["accepted"]:
             continue
@@ -426,13 +431,26 @@ def skipped(effect: str, why: str) -> dict:
 
 # ---- the catalogue --------------------------------------------------------------------------
 def _bounds_check(checks):
-    """f(parameters) -> (ok, why) from (label, value_of(params), lo, hi) tuples."""
+    """f(parameters) -> (ok, why) from (label, value_of(params), lo, hi) tuples; its
+    ``miss(parameters)`` is how many times too large (or too small) the worst value is
+    (1 within the bounds, inf on the wrong side of 0)."""
     def check(params):
         for label, value_of, lo, hi in checks:
             value = value_of(params)
             if not lo <= value <= hi:
                 return False, f"{label} = {value:.4g} outside [{lo:g}, {hi:g}]"
         return True, ""
+
+    def miss(params):
+        worst = 1.0
+        for _, value_of, lo, hi in checks:
+            value = value_of(params)
+            if value > hi:
+                worst = max(worst, value / hi if hi > 0 else math.inf)
+            elif value < lo:
+                worst = max(worst, lo / value if value > 0 else math.inf)
+        return worst
+    check.miss = miss
     return check
 
 

@@ -46,6 +46,7 @@ CASES = {
     "air_without_air1": ({"air": {"displacement_m3": 700e-6, "brake_chamber_m3": 0.012,
                                   "other_use_kg_per_s": 1.5e-3}},
                          {"air_compressor"}, "AIR1", 0, ["air_compressor"]),
+    "alternator": ({}, {"alternator"}, None, 0, ["alternator_load"]),
     "grade": ({"route_hills": HILLY}, set(), "VDS.pitch_deg", 0, ["road_grade"]),
     "grade_gentle": ({}, set(), "VDS.pitch_deg", 0, ["road_grade"]),
     "mass": ({}, set(), "VW", 90, ["passenger_mass", "vehicle_mass"]),
@@ -280,6 +281,20 @@ def test_air_without_its_pressure_names_nothing_false(city12, artic18, base):
     report = {"city12": city12, "artic18": artic18}[base]["air_without_air1"]["report"]
     names = {s["effect"] for s in report["steps"]}
     assert not names & (AUXILIARY_EFFECTS - {"air_compressor"}), names
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("base", ["city12", "artic18"])
+def test_hidden_alternator_named_first_and_its_fuel_found(city12, artic18, base):
+    """The alternator's electrical load left out of SPN 514 (2.5 / 4.4 kW at the crank): named
+    first, cumulative error ≥ 5× smaller (measured 31× / 200×). Its RMSE falls to the
+    control's floor (city12 428 -> 264 g/h, control 282; artic18 1133 -> 657, control
+    659), not 2×: that would need 214 / 567 g/h, below what the model leaves with nothing
+    hidden."""
+    report = {"city12": city12, "artic18": artic18}[base]["alternator"]["report"]
+    _check_named_first(report, CASES["alternator"][4])
+    b, f = report["baseline"], report["final"]
+    assert abs(f["cumulative_fuel_error_pct"]) * 5 <= abs(b["cumulative_fuel_error_pct"]), (b, f)
 
 
 @pytest.mark.slow
