@@ -287,7 +287,7 @@ def test_air_without_its_pressure_names_nothing_false(city12, artic18, base):
 @pytest.mark.parametrize("base", ["city12", "artic18"])
 def test_hidden_alternator_named_first_and_its_fuel_found(city12, artic18, base):
     """The alternator's electrical load left out of SPN 514 (2.5 / 4.4 kW at the crank): named
-    first, cumulative error ≥ 5× smaller (measured 31× / 200×). Its RMSE falls to the
+    first, cumulative error ≥ 5× smaller (measured 31× / 190×). Its RMSE falls to the
     control's floor (city12 428 -> 264 g/h, control 282; artic18 1133 -> 657, control
     659), not 2×: that would need 214 / 567 g/h, below what the model leaves with nothing
     hidden."""
