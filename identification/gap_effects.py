@@ -769,9 +769,8 @@ def refit_grade_profile(effect: Effect, lin: Linearisation, r: np.ndarray, mass:
     (a smoothed profile's mass share is folded into its grades)."""
     from dataclasses import replace
 
-    from identification.gap_tables import white_noise_level
-
     from identification.gap import drive_distance_m
+    from identification.gap_tables import white_noise_level
 
     p = effect.parameters
     eta = float(p["efficiency"])
