@@ -83,8 +83,11 @@ $(OUT)/fuelmap/fuelmap.json: $(OUT)/outliers/outliers.json $(OUT)/torque/torque.
 $(OUT)/driveline/driveline.json: $(OUT)/aligned.parquet $(SET)/driveline.json
 	$(BUSMAP) driveline $(OUT)/aligned.parquet -o $(OUT)/driveline
 
+# with DEM=dir the converter's force balance takes the DEM grade (else the VDS pitch, instrumented)
 $(OUT)/converter/converter.json: $(OUT)/aligned.parquet $(OUT)/driveline/driveline.json $(SET)/converter.json
-	$(BUSMAP) converter $(OUT)/aligned.parquet --driveline $(OUT)/driveline -o $(OUT)/converter
+	$(BUSMAP) converter $(OUT)/aligned.parquet --driveline $(OUT)/driveline \
+	  $(if $(DEM),--dem $(DEM) $(if $(filter %.mcap,$(RECORDING)),--recording $(RECORDING))) \
+	  -o $(OUT)/converter
 
 $(OUT)/maps/maps.json: $(OUT)/fuelmap/fuelmap.json $(OUT)/torque/torque.json \
 		$(OUT)/converter/converter.json $(OUT)/driveline/driveline.json $(OUT)/aligned.parquet \

@@ -22,11 +22,25 @@ from simulation.engine import FuelInterpolator
 from simulation.maps import read_map, read_vfld, read_vtcc
 
 
-def visited_points(run: Path, truth: Path) -> tuple[np.ndarray, np.ndarray]:
-    """True (engine speed rpm, bare-engine torque N m) at the times of the run's steady
-    samples: where the bus really was when the pipeline used its data. Speeds a hair
-    under the map's lowest speed (an idle governor settling) are read at its edge, as the
-    bus model does."""
+#: EEC3 SPN 2978 (estimated engine parasitic losses) as busmap synth names it when omitted.
+SPN2978 = "EEC3.est_parasitic_loss_pct"
+
+
+def spn514_counts_known_auxiliaries(truth: Path) -> bool:
+    """Whether the run's friction curve holds the engine-known auxiliaries: SPN 514 counts
+    them (J1939-71) and, without SPN 2978 to take them out, busmap's map torque is net of
+    them (docs/identification.md, the torque convention)."""
+    doc = json.loads((Path(truth) / "truth.json").read_text())
+    omitted = doc.get("injected", {}).get("omitted", {})
+    return SPN2978 in omitted.get("signals", []) or "EEC3" in omitted.get("messages", [])
+
+
+def visited_points(run: Path, truth: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """True (engine speed rpm, bare-engine torque N m, map torque N m) at the times of the
+    run's steady samples: where the bus really was when the pipeline used its data. The map
+    torque is busmap's axis, net of what SPN 514 counts (the bare torque less the known
+    auxiliaries on a bus without SPN 2978). Speeds a hair under the map's lowest speed (an
+    idle governor settling) are read at its edge, as the bus model does."""
     start_s = Settings.load(SHIPPED).get("synth.start_ns") / 1e9
     trace = pl.read_parquet(truth / "truth_trace.parquet")
     samples = pl.read_parquet(run / "points" / "samples.parquet")
@@ -34,8 +48,10 @@ def visited_points(run: Path, truth: Path) -> tuple[np.ndarray, np.ndarray]:
     i = np.clip(np.searchsorted(t, samples["time_s"].to_numpy() - 1e-6), 0, len(t) - 1)
     speed = trace["engine_speed_rpm"].to_numpy()[i]
     torque = (trace["engine_indicated_torque_nm"] - trace["engine_friction_torque_nm"]).to_numpy()[i]
+    known = trace["aux_known_torque_nm"].to_numpy()[i] if spn514_counts_known_auxiliaries(truth) \
+        else np.zeros_like(torque)
     speed = np.maximum(speed, read_map(truth / "truth.vmap").speed_rpm.min())
-    return speed, torque
+    return speed, torque, torque - known
 
 
 def _errors_pct(estimate: np.ndarray, true: np.ndarray) -> dict:
@@ -48,21 +64,22 @@ def _errors_pct(estimate: np.ndarray, true: np.ndarray) -> dict:
 
 def fuel_map_accuracy(run: Path, truth: Path) -> dict:
     """Fuel map against the truth at the visited points inside the measured hull (and with
-    positive torque, where a relative error means something): busmap's map
+    positive torque, where a relative error means something), each read at its own torque
+    convention (:func:`visited_points`): busmap's map
     (maps/engine.vmap) and the naive baseline — bin means of the accepted bins,
     interpolated linearly by ``scipy.interpolate.griddata`` — side by side, and the ratio
     baseline / busmap of each figure."""
     run, truth = Path(run), Path(truth)
-    speed, torque = visited_points(run, truth)
+    speed, torque, axis = visited_points(run, truth)
     hull = Polygon(np.array(json.loads((run / "fuelmap" / "fuelmap.json").read_text())
                             ["identified"]["hull"]))
-    inside = hull.contains_points(np.c_[speed, torque]) & (torque > 0)
-    speed, torque = speed[inside], torque[inside]
+    inside = hull.contains_points(np.c_[speed, axis]) & (axis > 0)
+    speed, torque, axis = speed[inside], torque[inside], axis[inside]
     true = FuelInterpolator(read_map(truth / "truth.vmap"))(speed, torque, outside="nearest")
-    ours = FuelInterpolator(read_map(run / "maps" / "engine.vmap"))(speed, torque, outside="nearest")
+    ours = FuelInterpolator(read_map(run / "maps" / "engine.vmap"))(speed, axis, outside="nearest")
     bins = pl.read_parquet(run / "outliers" / "clean.parquet").filter(~pl.col("rejected"))
     base = griddata(np.c_[bins["engine_speed_rpm"], bins["torque_nm"]], bins["fuel_mean_g_per_h"],
-                    np.c_[speed, torque], method="linear")
+                    np.c_[speed, axis], method="linear")
     result = {"busmap": _errors_pct(ours, true), "baseline": _errors_pct(base, true)}
     result["baseline_points_outside_its_triangulation"] = int(np.isnan(base).sum())
     result["ratio_baseline_over_busmap"] = {
@@ -94,7 +111,8 @@ def curves_accuracy(run: Path, truth: Path) -> dict:
         true = np.interp(n, vfld.speed_rpm, true_col)
         err = np.abs(t / true - 1) * 100 if rel else np.abs(t - true)
         out[key] = {"supported_rpm": c["supported_rpm"], "points": int(len(n)),
-                    ("max_abs_pct" if rel else "max_abs_nm"): round(float(err.max()), 3)}
+                    ("max_abs_pct" if rel else "max_abs_nm"):
+                        round(float(err.max()), 3) if len(err) else None}
     return out
 
 

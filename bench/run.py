@@ -14,6 +14,7 @@ from bench import bench_hybrid  # noqa: E402
 from bench import bench_gap  # noqa: E402
 from bench import bench_fleet  # noqa: E402
 from bench import bench_accuracy  # noqa: E402
+from bench import bench_random_buses  # noqa: E402
 from bench.common import save  # noqa: E402
 
 
@@ -31,6 +32,9 @@ def main() -> int:
         "gap": bench_gap.run(settings.get("bench.gap_minutes")),
         "fleet": bench_fleet.run(settings),
         "accuracy": bench_accuracy.run(settings.get("bench.accuracy_minutes"), settings.get("bench.accuracy_seeds")),
+        "random_buses": bench_random_buses.run(
+            settings.get("bench.random_buses_minutes"), settings.get("bench.random_buses_seeds"),
+            settings.get("bench.random_buses_gap_cases"), settings.get("bench.random_buses_workers")),
     }
     for name, result in results.items():
         path = save(name, result)

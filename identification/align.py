@@ -92,7 +92,8 @@ COLUMNS = [
     "engine_torque_mode", "coolant_temp_degc", "ambient_air_temp_degc",
     "barometric_pressure_kpa", "fan_speed_rpm", "fan_drive_state", "air_supply_pressure_kpa",
     "vehicle_mass_kg",
-    "latitude_deg", "longitude_deg", "altitude_m", "pitch_deg", "navigation_speed_m_per_s",
+    "latitude_deg", "longitude_deg", "altitude_m", "pitch_deg", "pitch_raw_deg",
+    "navigation_speed_m_per_s",
 ]
 
 
@@ -528,6 +529,7 @@ def align(folder: str | Path, cfg: dict, assumed: dict, *, fuel_lag: dict | None
         friction.fit(friction_bins(cols["engine_speed_rpm"], reported, friction_cfg["bin_rpm"]))
     derived = derive(cols, ref["value"], cfg, assumed, friction)
     cols.update(derived)
+    pitch_share = correct_pitch(cols, cfg["pitch_acceleration"])
 
     lag = FuelLag(cfg["fuel_lag_step_s"], cfg["fuel_lag_max_s"], cfg["fuel_lag_tau_step_s"])
     lag_inputs = None
@@ -568,7 +570,9 @@ def align(folder: str | Path, cfg: dict, assumed: dict, *, fuel_lag: dict | None
               "frames_used": {m: series[m].height for m in series}}
     identified = {"reference_torque_nm": ref, "ec1": ec1,
                   "engine_inertia_kg_m2": (ec1 or {}).get("engine_moment_of_inertia_kgm2"),
-                  "fuel_lag": fuel_lag, "friction": friction.summary(), "sources": sources, "missing_messages": missing,
+                  "fuel_lag": fuel_lag, "friction": friction.summary(),
+                  "pitch_acceleration_share": pitch_share, "sources": sources,
+                  "missing_messages": missing,
                   "time_span_s": [t_start, t_end], "dt_s": dt}
     status = "ok"
     if "EEC1" not in series:
@@ -727,6 +731,25 @@ def derive(cols: dict[str, np.ndarray], ref_nm: float | None, cfg: dict, assumed
     out["acceleration_m_per_s2"] = centred_slope(cols["vehicle_speed_m_per_s"], cfg["dt_s"],
                                                  cfg["accel_window_s"])
     return out
+
+
+def correct_pitch(cols: dict[str, np.ndarray], cfg: dict) -> dict | None:
+    """Take out of ``pitch_deg`` (VDS SPN 583) the share of the acceleration an
+    accelerometer-based pitch reads (:mod:`identification.pitch_acceleration`), in place;
+    ``pitch_raw_deg`` keeps the pitch as sent. Returns the estimate (None without a pitch)."""
+    from identification.pitch_acceleration import corrected_pitch_deg, pitch_acceleration_share
+    from identification.road import distance_from_speed
+
+    pitch, v = cols["pitch_deg"], cols["vehicle_speed_m_per_s"]
+    cols["pitch_raw_deg"] = pitch.copy()
+    if not (np.isfinite(pitch).any() and np.isfinite(v).any()):
+        return None
+    distance, _ = distance_from_speed(cols["time_s"], v)
+    share = pitch_acceleration_share(distance, v, cols["acceleration_m_per_s2"], pitch, cfg)
+    if share["applied"]:
+        cols["pitch_deg"] = np.where(np.isfinite(pitch), corrected_pitch_deg(
+            pitch, cols["acceleration_m_per_s2"], share["k"]), np.nan)
+    return share
 
 
 def centred_slope(x: np.ndarray, dt_s: float, window_s: float) -> np.ndarray:

@@ -15,13 +15,18 @@ the gear,
 
     T_turbine · i_g / (r_dyn / i_axle) = s_g · [c_a m a + c_g m g sin θ + c_0 m g + c_v v²],
 
-with m from VW (SPN 582), θ from VDS pitch (SPN 1337 … as aligned), a and v from CCVS, i_g
-and r_dyn/i_axle from the driveline stage. The coefficients — c_a = (1 + e)/η, c_g = 1/η,
-c_0 = f/η, c_v = ½ρC_dA/η — are fitted by robust least squares (Huber, statsmodels RLM) on
-locked-converter phases, where T_turbine = T_brake is known, and s_g is each gear's
-remaining efficiency factor (median ratio there). As in the bus model
-(:mod:`simulation.vehicle`), a locked converter's engine inertia is part of the effective
-rotating mass; with the converter open it is on the pump side and taken out by J dω/dt.
+with m from VW (SPN 582), a and v from CCVS, i_g and r_dyn/i_axle from the driveline stage,
+and θ from the DEM (``--dem``) or else the VDS pitch (SPN 583) instrumented by its own
+distance profile (:mod:`identification.converter_grade`: a noisy pitch as the regressor
+would attenuate 1/η). The coefficients — c_a = (1 + e)/η, c_g = 1/η, c_0 = f/η,
+c_v = ½ρC_dA/η — are fitted on locked-converter phases, where T_turbine = T_brake is known
+(robust least squares, Huber, statsmodels RLM, on the DEM grade; two-stage least squares
+on the instrumented pitch), with 95 % intervals from a block bootstrap; s_g is each gear's
+remaining efficiency factor (median ratio there). μ(ν) is not identified, and says why,
+when the interval of 1/η is too wide or a coefficient leaves its physical range. As in the
+bus model (:mod:`simulation.vehicle`), a locked converter's engine inertia is part of the
+effective rotating mass; with the converter open it is on the pump side and taken out by
+J dω/dt.
 Gears never seen locked take s_g of the nearest gear that was. Samples with the service
 brake applied, shifting, near a lockup engagement or release, or at too low speed or pump
 torque are left out (counted). A gear the converter is never locked in (first gear, as a
@@ -38,8 +43,8 @@ import numpy as np
 import polars as pl
 
 from acquisition.errors import InputError
-from identification.driveline import (RAD_S_PER_RPM, col, missing, near_change, read_aligned,
-                                      robust_stats, stage_document, write_json)
+from identification.driveline import (RAD_S_PER_RPM, col, missing, near_change, per_gear,
+                                      read_aligned, robust_stats, stage_document, write_json)
 
 G_M_PER_S2 = 9.80665  # standard gravity (ISO 80000-3)
 
@@ -101,18 +106,16 @@ def signals(df: pl.DataFrame, meta: dict, driveline: dict, cfg: dict, assumed: d
     brake_p = centred_mean(col(df, "engine_brake_torque_nm"), wp)
     gear = col(df, "current_gear")
     ratio_of = {r["gear"]: r["ratio"] for r in driveline.get("gear_ratios") or []}
-    i_g = np.array([ratio_of.get(int(g), np.nan) if np.isfinite(g) else np.nan for g in gear])
+    i_g = per_gear(gear, ratio_of)
     mass = col(df, "vehicle_mass_kg")
     mass_source = "VW SPN 582"
     if not np.isfinite(mass).any():
         m = (driveline.get("mass_kg") or {}).get("median") or assumed["mass_kg"]
         mass, mass_source = np.full(len(t), float(m)), "assumed: pipeline.toml [identification.assumed] mass_kg"
     mass = np.where(np.isfinite(mass), mass, np.nanmedian(mass))
-    pitch = col(df, "pitch_deg")
-    grade_source = "VDS pitch"
-    if not np.isfinite(pitch).any():
-        pitch, grade_source = np.zeros(len(t)), "none: level road assumed (no VDS pitch)"
-    pitch = np.where(np.isfinite(pitch), centred_mean(pitch, w), 0.0)
+    pitch = centred_mean(col(df, "pitch_deg"), w)
+    grade_source = ("VDS pitch" if np.isfinite(pitch).any()
+                    else "none: level road assumed (no VDS pitch)")
     braking = (col(df, "brake_switch") == 1) | (col(df, "brake_pedal_pct") > cfg["max_brake_pedal_pct"])
     # Only changes between driving gears are shifts: engaging first gear from neutral at a
     # pull-away is where the converter works near stall, the samples most wanted here.
@@ -130,7 +133,8 @@ def signals(df: pl.DataFrame, meta: dict, driveline: dict, cfg: dict, assumed: d
             "gear": gear, "i_g": i_g, "k_m": driveline.get("wheel_radius_over_axle_ratio_m"),
             "lock": col(df, "lockup_engaged"), "v": col(df, "vehicle_speed_m_per_s"),
             "a": col(df, "acceleration_m_per_s2"), "m": mass,
-            "sin_theta": np.sin(np.radians(pitch)), "braking": braking, "shifting": shifting,
+            "sin_theta": np.sin(np.radians(np.nan_to_num(pitch))),
+            "pitch_sin_theta": np.sin(np.radians(pitch)), "braking": braking, "shifting": shifting,
             "pedal": col(df, "accelerator_pedal_pct"),
             "sources": {"engine_inertia_kg_m2": inertia, "inertia_source": inertia_source,
                         "mass": mass_source, "grade": grade_source}}
@@ -178,26 +182,42 @@ def speed_lead(df: pl.DataFrame, meta: dict, driveline: dict, cfg: dict, assumed
             "method": "least median |ln MP1000 − bin median| over the lead grid"}
 
 
-def _regressors(s: dict) -> np.ndarray:
-    """[m a, m g sin θ, m g, v²]: the road-load terms, N (and m²/s² for the drag)."""
-    return np.column_stack([s["m"] * s["a"], s["m"] * G_M_PER_S2 * s["sin_theta"],
+def _regressors(s: dict, sin_theta: np.ndarray | None = None) -> np.ndarray:
+    """[m a, m g sin θ, m g, v²]: the road-load terms, N (and m²/s² for the drag); sin θ is
+    ``s["sin_theta"]`` unless given."""
+    sin_theta = s["sin_theta"] if sin_theta is None else sin_theta
+    return np.column_stack([s["m"] * s["a"], s["m"] * G_M_PER_S2 * sin_theta,
                             s["m"] * G_M_PER_S2, s["v"] ** 2])
 
 
 class ForceBalance:
     """Wheel-force model T_turbine · i_g / (r/i_axle) = s_g · X·c, fitted where the converter
-    is locked (scikit-learn-like: ``fit``, ``predict``; learned ``coef_``, ``gear_scale_``)."""
+    is locked (scikit-learn-like: ``fit``, ``predict``; learned ``coef_``, ``gear_scale_``).
+
+    ``fit(x, y, gear)``: robust least squares (Huber); with instruments ``z`` (x with the
+    instrumented column replaced) two-stage least squares. ``x_scale``: the regressors the
+    gear factors s_g are taken with (the best grade estimate; default ``x``)."""
 
     NAMES = ("(1+e)/eta", "1/eta", "f/eta", "0.5 rho CdA/eta")
 
     def __init__(self, min_samples: int) -> None:
         self.min_samples = min_samples
 
-    def fit(self, x: np.ndarray, y: np.ndarray, gear: np.ndarray) -> "ForceBalance":
+    @staticmethod
+    def coefficients(x: np.ndarray, y: np.ndarray, z: np.ndarray | None = None) -> np.ndarray:
+        """c of y = X c: Huber RLM (statsmodels), or IV2SLS with instruments ``z``."""
         import statsmodels.api as sm
 
-        fit = sm.RLM(y, x, M=sm.robust.norms.HuberT()).fit()
-        self.coef_ = np.asarray(fit.params)
+        if z is None:
+            return np.asarray(sm.RLM(y, x, M=sm.robust.norms.HuberT()).fit().params)
+        from statsmodels.sandbox.regression.gmm import IV2SLS
+
+        return np.asarray(IV2SLS(y, x, z).fit().params)
+
+    def fit(self, x: np.ndarray, y: np.ndarray, gear: np.ndarray, z: np.ndarray | None = None,
+            x_scale: np.ndarray | None = None) -> "ForceBalance":
+        self.coef_ = self.coefficients(x, y, z)
+        x = x if x_scale is None else x_scale
         ratio = y / (x @ self.coef_)
         self.gear_scale_ = {}
         for g in np.unique(gear):
@@ -230,17 +250,34 @@ def implausible(model: ForceBalance, bounds: dict) -> list[str]:
             if name in bounds and not bounds[name][0] <= value <= bounds[name][1]]
 
 
-def calibrate(s: dict, cfg: dict) -> tuple[ForceBalance | None, dict]:
-    """The force balance on locked, driving, unbraked, steady samples."""
+def calibration_rows(s: dict, cfg: dict, grade: dict | None = None) -> dict:
+    """The force balance's rows: locked, driving, unbraked, steady samples with every term
+    finite (``use``); y, the regressors x (grade: ``grade["regressor"]``), the instruments z
+    (``grade["instrument"]``, or None) and the regressors with the grade estimate (x_scale,
+    ``grade["predict"]``). Without ``grade``, ``s["sin_theta"]`` throughout."""
+    grade = grade or {"regressor": s["sin_theta"], "instrument": None, "predict": s["sin_theta"]}
     y = s["brake_nm"] * s["i_g"] / s["k_m"]
-    x = _regressors(s)
+    x, xs = _regressors(s, grade["regressor"]), _regressors(s, grade["predict"])
+    z = None if grade["instrument"] is None else _regressors(s, grade["instrument"])
+    finite = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(xs), axis=1)
+    if z is not None:
+        finite &= np.all(np.isfinite(z), axis=1)
     use = ((s["lock"] == 1) & (s["gear"] >= 1) & ~s["braking"] & ~s["shifting"]
            & (s["v"] >= cfg["min_speed_m_per_s"]) & (s["brake_nm"] >= cfg["min_pump_torque_nm"])
-           & np.isfinite(y) & np.all(np.isfinite(x), axis=1))
-    counts = {"locked_samples": int(np.nansum(s["lock"] == 1)), "used": int(use.sum())}
-    if use.sum() < cfg["min_calibration_samples"]:
+           & np.isfinite(y) & finite)
+    return {"use": use, "y": y[use], "x": x[use], "x_scale": xs[use], "t": s["t"][use],
+            "gear": s["gear"][use], "z": None if z is None else z[use]}
+
+
+def calibrate(s: dict, cfg: dict, grade: dict | None = None) -> tuple[ForceBalance | None, dict]:
+    """The force balance on locked, driving, unbraked, steady samples
+    (:func:`calibration_rows`)."""
+    rows = calibration_rows(s, cfg, grade)
+    counts = {"locked_samples": int(np.nansum(s["lock"] == 1)), "used": int(rows["use"].sum())}
+    if rows["use"].sum() < cfg["min_calibration_samples"]:
         return None, counts
-    model = ForceBalance(cfg["min_bin_samples"]).fit(x[use], y[use], s["gear"][use])
+    model = ForceBalance(cfg["min_bin_samples"]).fit(rows["x"], rows["y"], rows["gear"],
+                                                     rows["z"], rows["x_scale"])
     return model, counts
 
 
@@ -406,8 +443,13 @@ def plot(pts: pl.DataFrame, binned: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def run_stage(aligned: Path, driveline_dir: Path, out: Path, cfg: dict, assumed: dict) -> dict:
-    """Read aligned.parquet and driveline.json, identify, write converter.json, points, plot."""
+def run_stage(aligned: Path, driveline_dir: Path, out: Path, cfg: dict, assumed: dict,
+              road_cfg: dict | None = None, dem: Path | None = None,
+              recording: Path | None = None) -> dict:
+    """Read aligned.parquet and driveline.json, identify, write converter.json, points, plot.
+    ``dem`` (SRTM tiles) gives the force balance the DEM grade (the road stage's method,
+    settings ``road_cfg`` = ``[identification.road]``; positions from ``recording``'s NMEA
+    when given, else VP)."""
     started = time.monotonic()
     df, meta = read_aligned(aligned)
     driveline = read_driveline(driveline_dir)
@@ -423,32 +465,152 @@ def run_stage(aligned: Path, driveline_dir: Path, out: Path, cfg: dict, assumed:
         nid.append({"what": "converter μ(ν) and MP1000(ν)",
                     "why": "no gear ratios in driveline.json"})
     else:
-        _identify(df, meta, driveline, cfg, assumed, out, ident, nid, counts)
-    doc = stage_document("converter", ["aligned.parquet", "driveline/driveline.json"], cfg,
+        _identify(df, meta, driveline, cfg, assumed, out, ident, nid, counts, road_cfg, dem,
+                  recording)
+    inputs = (["aligned.parquet", "driveline/driveline.json"] + (["dem"] if dem else [])
+              + (["recording"] if dem and recording else []))
+    doc = stage_document("converter", inputs, cfg,
                          ident, nid, counts, ident.pop("_plots", []), started,
                          ["mp1000_nm", "torque_ratio"])
     write_json(doc, out / "converter.json")
     return doc
 
 
-def _identify(df, meta, driveline, cfg, assumed, out, ident, nid, counts) -> None:
+def grade_terms(df: pl.DataFrame, s: dict, cfg: dict, road_cfg: dict | None,
+                dem: Path | None = None, recording: Path | None = None) -> dict:
+    """The road grade the force balance takes (sin θ per sample): ``regressor`` (in the
+    fit), ``instrument`` (two-stage least squares, or None), ``predict`` (the grade estimate
+    the turbine torque and the gear factors are computed with), ``source`` (dem, vds_pitch,
+    none), ``description``, ``figures`` and ``notes`` (why a better source was not used).
+    The DEM's when ``dem`` is given and the road stage's method can read it, else the VDS
+    pitch instrumented by its distance profile (:mod:`identification.converter_grade`),
+    else none (a level road: the grade term cannot be fitted)."""
+    from identification.converter_grade import cross_fitted_profile, dem_grade
+    from identification.road import distance_from_speed
+
+    notes: list[str] = []
+    if dem is not None:
+        got = dem_grade(df, road_cfg, dem, recording)
+        if "why" not in got:
+            g = got["sin_theta"]
+            return {"source": "dem", "regressor": g, "instrument": None, "predict": g,
+                    "description": "DEM (SRTM at the GPS positions, smoothing spline over "
+                                   "distance)",
+                    "method": "robust least squares (Huber RLM) with the DEM grade",
+                    "figures": got["figures"], "notes": notes}
+        notes.append(got["why"])
+    level = {"source": "none", "regressor": s["sin_theta"], "instrument": None,
+             "predict": s["sin_theta"], "method": "robust least squares (Huber RLM), level road",
+             "figures": {}, "notes": notes}
+    if not np.isfinite(s["pitch_sin_theta"]).any():
+        if dem is None:
+            notes.append("--dem DIR (SRTM tiles of the route) would give it the DEM grade")
+        return {**level, "description": s["sources"]["grade"]}
+    distance, _ = distance_from_speed(s["t"], s["v"])
+    prof = cross_fitted_profile(s["t"], distance, col(df, "pitch_deg"), cfg)
+    if "why" in prof:
+        notes.append(f"VDS pitch: {prof['why']}")
+        return {**level, "description": "none: level road assumed (the VDS pitch's distance "
+                "profile could not be built, and the pitch itself would bias 1/η)"}
+    return {"source": "vds_pitch", "regressor": s["pitch_sin_theta"],
+            "instrument": np.sin(np.radians(prof["instrument_deg"])),
+            "predict": np.sin(np.radians(prof["profile_deg"])),
+            "description": "VDS pitch, instrumented by its distance profile",
+            "method": "two-stage least squares (statsmodels IV2SLS): the 1-s mean pitch "
+                      "instrumented by the other fold's smoothing spline of pitch over distance",
+            "figures": {"pitch_noise_deg": prof["noise_deg"], "profile_lambda": prof["lambda"],
+                        "lambda_at_bound": prof["lambda_at_bound"],
+                        "bins_per_fold": prof["bins_per_fold"],
+                        "pitch_noise_method": "RMS of the pitch (as aligned) about the other "
+                                              "fold's profile"},
+            "notes": notes}
+
+
+def grade_estimate(s: dict, cfg: dict, grade: dict, model: ForceBalance) -> dict:
+    """converter.json's ``grade_estimator``: the source and method, the coefficients and
+    their 95 % block-bootstrap intervals, the grade signal where locked (SD of the grade
+    estimate, °), the first stage of an instrumented fit, the naive Huber fit on the 1-s
+    mean pitch (what the pitch's noise does to 1/η), and the grade source's figures."""
+    from identification.converter_grade import block_bootstrap, first_stage, percentile_ci
+
+    rows = calibration_rows(s, cfg, grade)
+    x, y, z = rows["x"], rows["y"], rows["z"]
+    draws = block_bootstrap(lambda i: ForceBalance.coefficients(
+        x[i], y[i], None if z is None else z[i]), rows["t"], cfg)
+    sin_theta = rows["x_scale"][:, 1] / rows["x_scale"][:, 2]
+    est = {"source": grade["source"], "grade": grade["description"], "method": grade["method"],
+           "coefficients": dict(zip(ForceBalance.NAMES, model.coef_.tolist())),
+           "ci95": dict(zip(ForceBalance.NAMES, percentile_ci(draws))),
+           "grade_signal_deg": float(np.degrees(np.std(np.arcsin(sin_theta)))),
+           "bootstrap": {"draws": len(draws), "block_s": cfg["ci_block_s"],
+                         "method": "blocks of locked samples resampled with replacement; "
+                                   "percentile interval"},
+           "n": int(len(y)), "notes": grade["notes"], **grade["figures"]}
+    if z is not None:
+        est["first_stage"] = first_stage(x[:, 1], z)
+    if np.isfinite(s["pitch_sin_theta"]).any():
+        naive = calibration_rows(s, cfg, {"regressor": s["pitch_sin_theta"], "instrument": None,
+                                          "predict": s["pitch_sin_theta"]})
+        c = ForceBalance.coefficients(naive["x"], naive["y"])
+        est["naive"] = {**dict(zip(ForceBalance.NAMES, c.tolist())),
+                        "method": "robust least squares (Huber RLM) on the 1-s mean VDS pitch: "
+                                  "its noise attenuates 1/η"}
+    return est
+
+
+def fit_force_balance(s: dict, cfg: dict, grade: dict, ident: dict, nid: list,
+                      counts: dict) -> ForceBalance | None:
+    """The locked-phase force balance with ``grade`` (:func:`grade_terms`), its figures in
+    ``ident["grade_estimator"]``; None (and why in ``nid``) when it is not identified: too
+    few samples, 1/η not identified by the grade (:func:`converter_grade.unidentified_why`),
+    or a coefficient outside ``force_balance_bounds``."""
+    from identification.converter_grade import unidentified_why
+
+    model, counts["calibration"] = calibrate(s, cfg, grade)
+    if model is None:
+        nid.append({"what": "torque ratio μ(ν)", "why": "too few locked-converter samples "
+                    "to calibrate the force balance"})
+        return None
+    rejected = dict(zip(ForceBalance.NAMES, model.coef_.tolist()))
+    notes = "".join(f"; {n}" for n in grade["notes"])
+    if grade["source"] != "none":
+        est = ident["grade_estimator"] = grade_estimate(s, cfg, grade, model)
+        if why := unidentified_why(est, cfg):
+            nid.append({"what": "torque ratio μ(ν)", "why": "the force balance's grade term "
+                        f"is not identified by this drive: {why}{notes}"})
+            ident["force_balance_rejected"] = rejected
+            return None
+    else:
+        ident["grade_estimator"] = {"source": "none", "grade": grade["description"],
+                                    "notes": grade["notes"]}
+    if bad := implausible(model, cfg["force_balance_bounds"]):
+        low = cfg["force_balance_bounds"].get("(1+e)/eta", [-np.inf])[0]
+        if grade["source"] == "vds_pitch" and model.coef_[0] < low:
+            # pitch = θ + k a/g (an inclinometer reads the specific force): the fit takes
+            # k m a into the pitch term, (1+e)/η comes out low by k/η; the DEM has no a/g
+            notes += ("; a VDS pitch that also reads the acceleration (k a/g) lowers "
+                      "(1+e)/η by k/η: --dem gives a grade that does not")
+        nid.append({"what": "torque ratio μ(ν)", "why": "the wheel-force balance fitted "
+                    "where the converter is locked is not physical (" + "; ".join(bad)
+                    + f"); grade: {grade['description']}{notes}"})
+        ident["force_balance_rejected"] = rejected
+        return None
+    return model
+
+
+def _identify(df, meta, driveline, cfg, assumed, out, ident, nid, counts, road_cfg=None,
+              dem=None, recording=None) -> None:
     s = signals(df, meta, driveline, cfg, assumed)
     ident["assumptions"] = s["sources"]
-    model = None
+    model = grade = None
     need = missing(df, "vehicle_speed_m_per_s", "acceleration_m_per_s2", "current_gear")
     if need or not s["k_m"]:
         nid.append({"what": "torque ratio μ(ν)", "why": need or "no r_dyn/i_axle in driveline.json"})
     else:
-        model, counts["calibration"] = calibrate(s, cfg)
-        if model is None:
-            nid.append({"what": "torque ratio μ(ν)", "why": "too few locked-converter samples "
-                        "to calibrate the force balance"})
-        elif bad := implausible(model, cfg["force_balance_bounds"]):
-            nid.append({"what": "torque ratio μ(ν)", "why": "the wheel-force balance fitted "
-                        "where the converter is locked is not physical (" + "; ".join(bad)
-                        + f"); grade: {s['sources']['grade']}"})
-            ident["force_balance_rejected"] = dict(zip(ForceBalance.NAMES, model.coef_.tolist()))
-            model = None
+        grade = grade_terms(df, s, cfg, road_cfg, dem, recording)
+        s["sources"]["grade"] = grade["description"]
+        s["sin_theta"] = grade["predict"]
+        model = fit_force_balance(s, cfg, grade, ident, nid, counts)
     if model is None:
         # MP1000 needs no turbine torque: a unit model keeps the code path, μ is dropped.
         model = ForceBalance(1)
@@ -456,13 +618,16 @@ def _identify(df, meta, driveline, cfg, assumed, out, ident, nid, counts) -> Non
     else:
         ident["force_balance"] = {
             "coefficients": dict(zip(ForceBalance.NAMES, model.coef_.tolist())),
+            "ci95": ident["grade_estimator"].get("ci95"),
             "gear_scale": model.gear_scale_, "n": model.n_,
             "median_abs_residual_n": model.residual_n_,
-            "method": "robust least squares (Huber) on locked-converter phases"}
+            "method": grade["method"] + " on locked-converter phases"}
     lead = speed_lead(df, meta, driveline, cfg, assumed, model)
     ident["speed_lead"] = lead
     if lead["lead_s"]:
         s = signals(df, meta, driveline, cfg, assumed, lead_s=lead["lead_s"])
+        if grade is not None:
+            s["sin_theta"] = grade["predict"]
     pts, counts["points"] = converter_points(s, model, cfg)
     if np.isfinite(model.coef_).all() and len(pts):
         ident["unlocked_gears"] = calibrate_unlocked_gears(pts, model, cfg)
@@ -496,4 +661,4 @@ def _identify(df, meta, driveline, cfg, assumed, out, ident, nid, counts) -> Non
 
 
 __all__ = ["ForceBalance", "calibrate", "converter_points", "bin_points", "run_stage",
-           "read_driveline"]
+           "read_driveline", "grade_terms", "grade_estimate"]

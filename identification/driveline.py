@@ -88,6 +88,16 @@ def col(df: pl.DataFrame, name: str) -> np.ndarray:
     return df[name].cast(pl.Float64).fill_null(float("nan")).to_numpy().astype(float)
 
 
+def per_gear(gear: np.ndarray, values: dict, default: float = np.nan) -> np.ndarray:
+    """``values[g]`` at each sample's gear g (ETC2 SPN 523, integer-valued or NaN), else
+    ``default``: a lookup over arrays, not a Python loop over samples."""
+    gear = np.asarray(gear, float)
+    out = np.full(gear.shape, float(default))
+    for g, value in values.items():
+        out[np.trunc(gear) == int(g)] = value
+    return out
+
+
 def has(df: pl.DataFrame, name: str, minimum: int = 1) -> bool:
     """The column exists and has at least ``minimum`` finite values."""
     return int(np.isfinite(col(df, name)).sum()) >= minimum
@@ -292,9 +302,9 @@ def lockup(df: pl.DataFrame, cfg: dict) -> tuple[dict | None, dict]:
     slip = 1.0 - n_t[locked] / n_e[locked]
     result: dict = {"slip_median": float(np.median(slip)),
                     "slip_p95": float(np.percentile(np.abs(slip), 95)), "n": int(locked.sum())}
-    per_gear = {int(g): int(((gear == g) & locked).sum()) for g in np.unique(gear[locked])
-                if np.isfinite(g)}
-    enough = [g for g, k in per_gear.items() if k >= cfg["min_gear_samples"] and g >= 1]
+    locked_samples = {int(g): int(((gear == g) & locked).sum()) for g in np.unique(gear[locked])
+                      if np.isfinite(g)}
+    enough = [g for g, k in locked_samples.items() if k >= cfg["min_gear_samples"] and g >= 1]
     result["min_gear"] = min(enough) if enough else None
     ok = np.isfinite(lock)
     idx = np.flatnonzero(ok)
@@ -536,9 +546,10 @@ def plot(df: pl.DataFrame, ident: dict, cfg: dict, path: Path) -> None:
     if len(r):
         bins = np.geomspace(max(r.min(), 0.1), r.max() * 1.05, 200)
         for g in np.unique(gear[mask & np.isfinite(gear)]):
-            a1.hist(ratio[mask & (gear == g)], bins=bins, alpha=0.6, label=f"gear {int(g)}")
+            a1.hist(ratio[mask & (gear == g)], bins=bins, alpha=0.6, histtype="stepfilled",
+                    label=f"gear {int(g)}")  # one polygon per gear, not 200 bars: seconds less
         if not np.isfinite(gear[mask]).any():
-            a1.hist(r, bins=bins, alpha=0.6, label="all")
+            a1.hist(r, bins=bins, alpha=0.6, histtype="stepfilled", label="all")
     for row in ident.get("gear_ratios") or []:
         a1.axvline(row["ratio"], color="k", lw=0.8)
     a1.set_xscale("log")

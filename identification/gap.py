@@ -6,7 +6,7 @@ explains it, and the model with that effect added (issue 9).
    :func:`simulation.vehicle.simulate`: the trace is imposed, the powertrain gives what it
    needs), with the grade the recording states (VDS pitch SPN 583, else the DEM's through
    the road stage when ``--dem`` is given, else 0), the recorded channels (ambient AMB
-   SPN 171, coolant ET1 SPN 110, fan FD SPN 1638/1639, brake EBC1 SPN 521, the parasitic
+   SPN 171, coolant ET1 SPN 110, fan FD SPN 977/1639, brake EBC1 SPN 521, the parasitic
    power EEC3 SPN 2978 the engine knows of). The simulated fuel goes through the fuel
    signal's first-order lag (aligned.json ``fuel_lag``) so that it is compared with LFE
    SPN 183 as the sensor reports it.
@@ -400,17 +400,23 @@ def baseline_bus_file(bus_path: Path, dest: Path, assumed: dict, cfg: dict
     balance): such a fit absorbs whatever the model lacks (a hidden fan becomes a higher
     rolling resistance) — not something the recording states directly (VW states the mass),
     so the assumed value goes in (pipeline.toml [identification.assumed]) and the road-load
-    and mass candidates can restore it. Returns (the file, {key: {"was", "now", "why"}})."""
+    and mass candidates can restore it. A road load from the wheel-and-crank force balance
+    (``kept_markers``), which keeps a crank load apart, stays when VW states the mass.
+    Returns (the file, {key: {"was", "now", "why"}})."""
     import re
     import tomllib
 
     text = bus_path.read_text(encoding="utf-8")
     data = tomllib.loads(text)
     prov = data.get("provenance", {})
+    fitted = lambda why: any(m in why for m in cfg["fitted_markers"])  # noqa: E731
+    mass_stated = not fitted(str(prov.get("vehicle.mass_kg", "")))
     restored = {}
     for key, name in ROAD_LOAD_ASSUMED.items():
         why = str(prov.get(f"vehicle.{key}", ""))
-        if not any(m in why for m in cfg["fitted_markers"]) or name not in assumed:
+        if not fitted(why) or name not in assumed:
+            continue
+        if mass_stated and any(m in why for m in cfg["kept_markers"]):
             continue
         was = data.get("vehicle", {}).get(key)
         now = float(assumed[name])
@@ -540,17 +546,26 @@ def _confirmed(winner, ranking, effects, bus, drive, windows, measured_w, cfg, k
     """The winner's form among the accepted candidates of the same effect (e.g. the grade
     from the smoothed altitude and the fused one), the one whose re-simulation leaves the
     smaller RMSE: their held-out scores come from the linearised model, which may tie where
-    the real model does not (a grade that puts the engine into fuel cut)."""
+    the real model does not (a grade that puts the engine into fuel cut). One found jointly
+    is re-simulated with its partner (its amplitude was fitted beside it)."""
     from identification import gap_effects
 
     same = [c for c in ranking if c["accepted"] and c["effect"] == winner["effect"]]
+    same = same[:int(cfg["confirm_alternatives"]) + 1]
     best = None
-    for c in same[:int(cfg["confirm_alternatives"]) + 1]:
-        trial = evaluate(bus.replace(effects=tuple(effects) + (gap_effects.to_effect(c, k),)),
+    for c in same:
+        trial_effects = [gap_effects.to_effect(c, k)]
+        if len(same) > 1 and c["evidence"].get("partner") is not None:
+            trial_effects.append(gap_effects.to_effect(
+                _partner_entry(c["evidence"]["partner"], c), k + 1))
+        trial = evaluate(bus.replace(effects=tuple(effects) + tuple(trial_effects)),
                          drive, windows, measured_w, cfg)
         if best is None or (trial.metrics["fuel_rate_rmse_g_per_h"]
                             < best[1].metrics["fuel_rate_rmse_g_per_h"]):
             best = (c, trial)
+    if len(same) > 1 and best[0]["evidence"].get("partner") is not None:  # the step alone
+        best = (best[0], evaluate(bus.replace(effects=tuple(effects) + (
+            gap_effects.to_effect(best[0], k),)), drive, windows, measured_w, cfg))
     return best
 
 
@@ -591,9 +606,7 @@ def _add_partner(partner, winner, state, effects, bus, bus_path, drive, windows,
     from identification import gap_effects
 
     k = len(steps) + 1
-    entry = {**partner, "evidence": {**winner["evidence"], "partner": {
-        "effect": winner["effect"], "parameters": winner["parameters"]},
-        "ci95_half_width": {}}}
+    entry = _partner_entry(partner, winner)
     effects = effects + [gap_effects.to_effect(entry, k)]
     step_path = out / "gap" / f"bus_step{k}.toml"
     gap_effects.write_bus_with_effects(bus_path, step_path,
@@ -612,14 +625,25 @@ def _add_partner(partner, winner, state, effects, bus, bus_path, drive, windows,
     return new_state, effects
 
 
+def _partner_entry(partner: dict, winner: dict) -> dict:
+    """The partner of a pair found jointly as a ranking entry of its own (the pair's
+    evidence, its own ``uses``)."""
+    return {**partner, "evidence": {**winner["evidence"], "partner": {
+        "effect": winner["effect"], "parameters": winner["parameters"]},
+        "ci95_half_width": {}, "uses": partner.get("uses", ""), "standstill": None}}
+
+
 def _headline(m: dict) -> dict:
     return {k: m[k] for k in ("fuel_rate_rmse_g_per_h", "cumulative_fuel_error_pct", "r2",
                               "measured_fuel_g", "simulated_fuel_g")}
 
 
 def _short(c: dict) -> dict:
-    return {k: c[k] for k in ("effect", "form", "accepted", "why", "cv_improvement_pct",
-                              "cv_t", "delta_bic", "plausible", "parameters")}
+    """A ranking row as the report lists it (``uses``: the evidence the fit read;
+    ``standstill``: its fit on the standstill windows)."""
+    return {**{k: c[k] for k in ("effect", "form", "accepted", "why", "cv_improvement_pct",
+                                 "cv_t", "delta_bic", "plausible", "parameters")},
+            "uses": c.get("uses", ""), "standstill": c.get("standstill")}
 
 
 def _rejected(items: list[dict]) -> list[dict]:
@@ -630,7 +654,7 @@ def _rejected(items: list[dict]) -> list[dict]:
         seen.add(c["effect"])
         out.append({"effect": c["effect"], "why": c["why"],
                     "cv_improvement_pct": c["cv_improvement_pct"], "cv_t": c["cv_t"],
-                    "parameters": c["parameters"]})
+                    "parameters": c["parameters"], "uses": c.get("uses", "")})
     return out
 
 

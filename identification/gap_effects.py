@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from simulation.auxiliaries import ENGINE_RUNNING_RPM
 from simulation.effects import AIR_LOADED_CHANNEL, G_M_PER_S2, Effect, _air_prepare
 
 #: Catalogue effects not fitted here yet (named in the report so that nobody assumes they were tried).
@@ -58,6 +59,12 @@ class Candidate:
     folds: np.ndarray | None = None   # fold of each window (None: the contiguous blocks)
     extra: dict = field(default_factory=dict)
     custom: object = None             # f(r, k) -> the fit dict, for a fit with a prior
+    uses: str = ""                    # the evidence (signals, SPNs) the form reads on this drive
+
+    @property
+    def crank_side(self) -> bool:
+        """A load on the crankshaft (it acts at standstill too), not a road force (∝ v)."""
+        return self.form != "road_force"
 
 
 # ---- features -------------------------------------------------------------------------------
@@ -120,9 +127,16 @@ def contiguous_folds(count: int, k: int) -> np.ndarray:
     return np.minimum((np.arange(count) * k) // max(count, 1), k - 1)
 
 
+def dm_lags(cfg: dict) -> int:
+    """The Newey–West bandwidth of the Diebold–Mariano t in windows: ``[gap] dm_lag_s``."""
+    return max(1, int(round(cfg["dm_lag_s"] / cfg["window_s"])))
+
+
 def diebold_mariano(r: np.ndarray, pred: np.ndarray, lags: int = 10) -> float:
     """t of the held-out loss difference d = r² − (r − r̂)² (Diebold & Mariano 1995), its
-    variance by Newey–West with ``lags`` windows (the residual is autocorrelated)."""
+    variance by Newey–West with ``lags`` windows (the residual is autocorrelated; measured on
+    a 20-min drive with a hidden fan: t 2.5, 2.1, 2.0, 1.9, 1.8 at 3, 10, 20, 40, 80 windows
+    of 2 s, so the bandwidth is not what keeps a 3-5 % load from significance)."""
     d = r * r - (r - pred) ** 2
     n = d.size
     x = d - d.mean()
@@ -134,9 +148,9 @@ def diebold_mariano(r: np.ndarray, pred: np.ndarray, lags: int = 10) -> float:
     return float(d.mean() / math.sqrt(var / n))
 
 
-def fit_candidate(cand: Candidate, r: np.ndarray, k: int) -> dict:
+def fit_candidate(cand: Candidate, r: np.ndarray, k: int, lags: int = 10) -> dict:
     """In-sample fit (best variant), time-blocked CV with the variant re-chosen per fold,
-    BIC and jackknife intervals."""
+    BIC and jackknife intervals; ``lags``: the Diebold–Mariano t's bandwidth (windows)."""
     folds = cand.folds if cand.folds is not None else contiguous_folds(r.size, k)
     stats = [block_stats(v.X, r, folds, k) for v in cand.variants]
     rr_fold = stats[0][2]
@@ -169,7 +183,7 @@ def fit_candidate(cand: Candidate, r: np.ndarray, k: int) -> dict:
     p = best.X.shape[1] + cand.grid_parameters
     sse0 = float(rr_fold.sum())
     improvement = 100.0 * float(gain.sum()) / sse0 if sse0 > 0 else 0.0
-    t_stat = diebold_mariano(r, pred)
+    t_stat = diebold_mariano(r, pred, lags)
     delta_bic = n * math.log(max(best_sse, 1e-12) / sse0) + p * math.log(n)
     if len(thetas) >= 2:
         th = np.array(thetas)
@@ -187,7 +201,7 @@ def fit_candidate(cand: Candidate, r: np.ndarray, k: int) -> dict:
             "sse_before": sse0, "sse_after": best_sse,
             "in_sample_improvement_pct": 100.0 * (1 - best_sse / sse0) if sse0 > 0 else 0.0,
             "cv_improvement_pct": improvement, "cv_t": t_stat, "cv_fold_gain": gain.tolist(),
-            "delta_bic": float(delta_bic), "fit": best.X @ best_theta}
+            "delta_bic": float(delta_bic), "fit": best.X @ best_theta, "cv_pred": pred}
 
 
 def _fit_figures(fit: dict, cfg: dict) -> dict:
@@ -203,48 +217,22 @@ def _fit_figures(fit: dict, cfg: dict) -> dict:
 
 def rank_candidates(drive, windows, state, cfg) -> list[dict]:
     """Every candidate the drive allows, fitted and ranked (best held-out improvement first),
-    each with ``accepted`` and ``why``."""
+    each with ``accepted`` and ``why``; then the pairs, proxies and the standstill order
+    (:func:`standstill_choice`)."""
     lin = Linearisation(drive, windows, state, cfg)
     r = state.residual
     k = int(cfg["cv_blocks"])
+    still = standstill_windows(lin, cfg)
+    added = {e.name for e in state.bus.effects}
     out = []
     for cand in catalogue(lin, state, cfg):
         if isinstance(cand, dict):  # not applicable on this drive
             out.append(cand)
             continue
-        fit = cand.custom(r, k) if cand.custom is not None else fit_candidate(cand, r, k)
-        ok, why_not = cand.plausible(fit["parameters"])
-        miss = 1.0 if ok or not hasattr(cand.plausible, "miss") \
-            else cand.plausible.miss(fit["parameters"])
-        reasons = []
-        if fit["cv_improvement_pct"] < cfg["min_cv_improvement_pct"]:
-            reasons.append(f"held-out improvement {fit['cv_improvement_pct']:.1f} % < "
-                           f"{cfg['min_cv_improvement_pct']:g} %")
-        if fit["cv_t"] < _t_needed(fit["cv_improvement_pct"], cfg):
-            reasons.append(f"not significant over the folds (t = {fit['cv_t']:.1f} < "
-                           f"{_t_needed(fit['cv_improvement_pct'], cfg):g})")
-        if fit["delta_bic"] > cfg["max_delta_bic"]:
-            reasons.append(f"ΔBIC {fit['delta_bic']:.0f} > {cfg['max_delta_bic']:g}")
-        if not ok:
-            reasons.append(f"implausible: {why_not}")
-        if not _determined(fit):
-            reasons.append("not determined: every amplitude's 95 % interval (jackknife over "
-                           "the folds) includes 0")
-        figures = _fit_figures(fit, cfg)
-        out.append({
-            "effect": cand.effect, "form": cand.form, "describe": cand.describe,
-            "parameters": _round(fit["parameters"]), "accepted": not reasons,
-            "why": "; ".join(reasons) if reasons else "accepted",
-            "plausible": ok, "plausibility": why_not if not ok else "within the bounds",
-            **{key: figures[key] for key in ("cv_improvement_pct", "cv_t", "delta_bic")},
-            "evidence": {
-                **figures,
-                "cv": f"{k} time blocks" if cand.folds is None else cand.extra.get("cv", "folds"),
-                "ci95_half_width": _round(fit["ci95_half_width"]),
-                "variants_searched": len(cand.variants),
-                "plausibility": why_not if not ok else "within the bounds"},
-            "_fit": fit, "_cand": cand, "_miss": miss,
-        })
+        fit = cand.custom(r, k) if cand.custom is not None else \
+            fit_candidate(cand, r, k, dm_lags(cfg))
+        evidence = standstill_evidence(cand, r, still, k, cfg, f"gap_{cand.effect}" in added)
+        out.append(_ranked_row(cand, fit, evidence, k, cfg))
     out.sort(key=lambda c: (not c["accepted"], -(c["cv_improvement_pct"] if c["cv_improvement_pct"] is not None else -1e9)))
     # Pairs only when something strong was there but no single candidate could take it
     # (one effect hidden behind another, e.g. behind a road load the identification bent).
@@ -254,8 +242,120 @@ def rank_candidates(drive, windows, state, cfg) -> list[dict]:
         pair = best_pair(out, r, k, cfg)
         if pair is not None:
             out.insert(0, pair)
+    standstill_choice(out, r, k, cfg)
     _reject_proxies(out, cfg)
     return out
+
+
+def _ranked_row(cand: Candidate, fit: dict, still: dict, k: int, cfg: dict) -> dict:
+    """A candidate's ranking row: its figures, whether it passes every test and why not."""
+    ok, why_not = cand.plausible(fit["parameters"])
+    miss = 1.0 if ok or not hasattr(cand.plausible, "miss") \
+        else cand.plausible.miss(fit["parameters"])
+    weak, other = _reasons(fit, ok, why_not, cfg)
+    on_standstill = bool(weak and not other and _standstill_accepts(fit, still, cfg))
+    if on_standstill:
+        why = (f"accepted on the standstill evidence: held-out improvement "
+               f"{still['cv_improvement_pct']:.1f} % there (t = {still['cv_t']:.1f}, "
+               f"{still['windows']} windows), {fit['cv_improvement_pct']:.1f} % over the drive "
+               f"(t = {fit['cv_t']:.1f})")
+    else:
+        why = "; ".join(weak + other) if weak or other else "accepted"
+    figures = _fit_figures(fit, cfg)
+    return {
+        "effect": cand.effect, "form": cand.form, "describe": cand.describe,
+        "parameters": _round(fit["parameters"]), "accepted": on_standstill or not (weak or other),
+        "why": why,
+        "plausible": ok, "plausibility": why_not if not ok else "within the bounds",
+        "uses": cand.uses, "standstill": still,
+        **{key: figures[key] for key in ("cv_improvement_pct", "cv_t", "delta_bic")},
+        "evidence": {
+            **figures,
+            "cv": f"{k} time blocks" if cand.folds is None else cand.extra.get("cv", "folds"),
+            "ci95_half_width": _round(fit["ci95_half_width"]),
+            "variants_searched": len(cand.variants),
+            "plausibility": why_not if not ok else "within the bounds",
+            "uses": cand.uses, "standstill": still},
+        "_fit": fit, "_cand": cand, "_miss": miss,
+        "_weak": "; ".join(weak) if on_standstill else "",
+    }
+
+
+def _reasons(fit: dict, ok: bool, why_not: str, cfg: dict) -> tuple[list, list]:
+    """Why a fit is not accepted: (the held-out figures too weak, every other reason)."""
+    weak, other = [], []
+    if fit["cv_improvement_pct"] < cfg["min_cv_improvement_pct"]:
+        weak.append(f"held-out improvement {fit['cv_improvement_pct']:.1f} % < "
+                    f"{cfg['min_cv_improvement_pct']:g} %")
+    if fit["cv_t"] < _t_needed(fit["cv_improvement_pct"], cfg):
+        weak.append(f"not significant over the folds (t = {fit['cv_t']:.1f} < "
+                    f"{_t_needed(fit['cv_improvement_pct'], cfg):g})")
+    if fit["delta_bic"] > cfg["max_delta_bic"]:
+        other.append(f"ΔBIC {fit['delta_bic']:.0f} > {cfg['max_delta_bic']:g}")
+    if not ok:
+        other.append(f"implausible: {why_not}")
+    if not _determined(fit):
+        other.append("not determined: every amplitude's 95 % interval (jackknife over the "
+                     "folds) includes 0")
+    return weak, other
+
+
+# ---- standstill: what only a crank load can explain ------------------------------------------
+def standstill_windows(lin: Linearisation, cfg: dict) -> np.ndarray:
+    """Windows in which the bus stands throughout (CCVS SPN 84 below ``[gap]
+    standstill_speed_m_per_s``) with the engine running: a road force (∝ v) is 0 there, a
+    crankshaft load (fan, A/C, compressor, alternator) is not."""
+    v = np.nan_to_num(lin.channels["vehicle_speed_m_per_s"], nan=np.inf)
+    still = (v < cfg["standstill_speed_m_per_s"]) & (lin.n > ENGINE_RUNNING_RPM)
+    return lin.windows.mean(still.astype(float)) > 0.999
+
+
+def standstill_evidence(cand: Candidate, r: np.ndarray, still: np.ndarray, k: int,
+                        cfg: dict, added: bool = False) -> dict:
+    """The candidate fitted on the standstill windows alone, cross-validated over ``k``
+    blocks of them in time order: its held-out improvement there (%), t and amplitudes, and
+    whether that supports it (``supported``: improvement ≥ ``standstill_min_cv_improvement_pct``,
+    t ≥ ``min_cv_t``, an amplitude determined and > 0; never for an effect a step has
+    ``added`` already: its amplitude is the re-fit's to correct). A road force cannot act
+    there."""
+    n = int(still.sum())
+    out = {"windows": n, "supported": False}
+    if not cand.crank_side:
+        return {**out, "why": "a road force: nothing at standstill"}
+    if cand.custom is not None or n < cfg["standstill_min_windows"]:
+        return {**out, "why": f"{n} standstill windows (< {cfg['standstill_min_windows']})"
+                if n < cfg["standstill_min_windows"] else "a fit with a prior"}
+    variants = [Variant(v.parameters, v.linear, v.X[still], v.lo, v.hi) for v in cand.variants]
+    sub = Candidate(cand.effect, cand.form, variants, cand.grid_parameters, cand.plausible, "")
+    fit = fit_candidate(sub, r[still], k, dm_lags(cfg))
+    amplitudes = {name: round(float(x), 1) for name, x in zip(fit["variant"].linear,
+                                                               fit["theta"])}
+    supported = bool(fit["cv_improvement_pct"] >= cfg["standstill_min_cv_improvement_pct"]
+                     and fit["cv_t"] >= cfg["min_cv_t"] and _determined(fit)
+                     and max(amplitudes.values()) > 0 and not added)
+    return {**out, "supported": supported, "cv_improvement_pct": round(fit["cv_improvement_pct"], 2),
+            "cv_t": round(fit["cv_t"], 2) if math.isfinite(fit["cv_t"]) else 999.0,
+            "amplitudes": amplitudes, "already_added": added,
+            "residual_mean_g_per_h": round(float(r[still].mean()), 1)}
+
+
+def _standstill_accepts(fit: dict, still: dict, cfg: dict) -> bool:
+    """A crank load the standstill windows support passes with a smaller held-out
+    improvement over the whole drive (``standstill_min_drive_cv_improvement_pct``): the
+    drive's accelerations carry most of the residual's variance (map slope and converter
+    errors) and hide a 3-5 % load there, but not at idle."""
+    return bool(still.get("supported")
+                and fit["cv_improvement_pct"] >= cfg["standstill_min_drive_cv_improvement_pct"])
+
+
+def _supported(row: dict) -> bool:
+    return bool((row.get("standstill") or {}).get("supported"))
+
+
+def _wheel_side(row: dict) -> bool:
+    """A road force (zero at standstill), or a pair led by one."""
+    cand = row.get("_cand")
+    return cand is not None and not cand.crank_side
 
 
 def _reject_proxies(ranked: list[dict], cfg: dict) -> None:
@@ -264,14 +364,19 @@ def _reject_proxies(ranked: list[dict], cfg: dict) -> None:
     times its improvement): then the residual's structure is something else (a 7 kW
     constant load is not an air compressor loaded most of the time plus an idle offset).
     An implausible one counts only when it misses its bounds by at most ``proxy_max_miss``
-    times (a 7 kW alternator, not a 115 kW A/C compressor: that is no effect at all)."""
+    times (a 7 kW alternator, not a 115 kW A/C compressor: that is no effect at all), and
+    never when it is a road force (a road load with a negative force or quadratic term is
+    a crank load's share bent into road-load terms, not a road load); a road force never
+    makes a crank load the standstill windows support a proxy (it is 0 there)."""
     rejected = [c for c in ranked if not c["accepted"] and c["cv_improvement_pct"] is not None
-                and c.get("_miss", 1.0) <= cfg["proxy_max_miss"]]
+                and c.get("_miss", 1.0) <= cfg["proxy_max_miss"]
+                and not (_wheel_side(c) and c.get("plausible") is False)]
     for c in ranked:
         if not c["accepted"]:
             continue
         better = [x for x in rejected if x["cv_improvement_pct"]
-                  >= cfg["proxy_ratio"] * max(c["cv_improvement_pct"], 0.0)]
+                  >= cfg["proxy_ratio"] * max(c["cv_improvement_pct"], 0.0)
+                  and not (_supported(c) and _wheel_side(x))]
         if better:
             b = max(better, key=lambda x: x["cv_improvement_pct"])
             c["accepted"] = False
@@ -317,9 +422,20 @@ def _joint_preselect(va: list[Variant], vb: list[Variant], r: np.ndarray, keep: 
     return [_joint(a, b) for _, a, b in scored[:keep]]
 
 
-def _judge_pair(fit: dict, ca: Candidate, cb: Candidate, r: np.ndarray, cfg: dict):
+def _member_parameters(v: Variant, theta: np.ndarray) -> dict:
+    """A pair member's parameters from its share of the joint amplitudes (a per-segment
+    mass as its list)."""
+    if getattr(v, "vector", False):
+        return {**v.parameters, v.linear[0]: [float(x) for x in theta]}
+    return {**v.parameters, **dict(zip(v.linear, map(float, theta)))}
+
+
+def _judge_pair(fit: dict, ca: Candidate, cb: Candidate, r: np.ndarray, cfg: dict,
+                lead: Candidate | None = None):
     """(a, b, lead, its parameters, partner, its parameters) when the joint fit passes every
-    test and both members are plausible, else None."""
+    test and both members are plausible, else None. ``lead``: the member that is the step
+    (else an effect the recording does not state before a correction, then the one that
+    adds more beyond the other)."""
     if (fit["cv_improvement_pct"] < cfg["min_cv_improvement_pct"]
             or fit["cv_t"] < _t_needed(fit["cv_improvement_pct"], cfg)
             or fit["delta_bic"] > cfg["max_delta_bic"]):
@@ -327,8 +443,7 @@ def _judge_pair(fit: dict, ca: Candidate, cb: Candidate, r: np.ndarray, cfg: dic
     v = fit["variant"]
     a, b = v.parameters["a"], v.parameters["b"]
     ta, tb = fit["theta"][:len(a.linear)], fit["theta"][len(a.linear):]
-    pa = {**a.parameters, **dict(zip(a.linear, map(float, ta)))}
-    pb = {**b.parameters, **dict(zip(b.linear, map(float, tb)))}
+    pa, pb = _member_parameters(a, ta), _member_parameters(b, tb)
     if not (ca.plausible(pa)[0] and cb.plausible(pb)[0]):
         return None
     half = fit["ci95_vector"]
@@ -336,16 +451,75 @@ def _judge_pair(fit: dict, ca: Candidate, cb: Candidate, r: np.ndarray, cfg: dic
         th, h = fit["theta"][lo:hi], half[lo:hi]
         if np.all(np.isfinite(h)) and not np.any(np.abs(th) > h):
             return None  # a member whose amplitudes are all within their intervals of 0
-    sse_joint = fit["sse_after"]
-    share_a = float(((r - b.X @ tb) ** 2).sum()) - sse_joint   # what a adds beyond b
-    share_b = float(((r - a.X @ ta) ** 2).sum()) - sse_joint
-    # An effect the recording does not state leads a correction of an identified road-load
-    # coefficient (the identification may have bent it to absorb that effect); else the one
-    # that adds more beyond the other.
-    a_first = (ca.effect not in CORRECTIONS, share_a) >= (cb.effect not in CORRECTIONS, share_b)
+    if lead is not None:
+        a_first = lead is ca
+    else:
+        sse_joint = fit["sse_after"]
+        share_a = float(((r - b.X @ tb) ** 2).sum()) - sse_joint   # what a adds beyond b
+        share_b = float(((r - a.X @ ta) ** 2).sum()) - sse_joint
+        # An effect the recording does not state leads a correction of an identified
+        # road-load coefficient (the identification may have bent it to absorb that
+        # effect); else the one that adds more beyond the other.
+        a_first = (ca.effect not in CORRECTIONS, share_a) >= (cb.effect not in CORRECTIONS,
+                                                              share_b)
     if a_first:
         return a, b, ca, pa, cb, pb
     return a, b, cb, pb, ca, pa
+
+
+def _best_joint(pairs: list, r: np.ndarray, k: int, cfg: dict, lead_first: bool = False):
+    """The pair of ``pairs`` ((candidate, candidate, held-out % to beat)) whose joint fit
+    passes :func:`_judge_pair` with the largest held-out improvement, as (fit, a, b, lead,
+    its parameters, partner, its parameters), or None. ``lead_first``: the first of each
+    pair leads."""
+    m = int(cfg["pair_variants"])
+    best = None
+    for ca, cb, beat in pairs:
+        combos = _joint_preselect(ca.variants, cb.variants, r, m * m,
+                                  int(cfg["pair_max_combinations"]))
+        joint = Candidate(f"{ca.effect}+{cb.effect}", "pair", combos,
+                          ca.grid_parameters + cb.grid_parameters, None, "")
+        fit = fit_candidate(joint, r, k, dm_lags(cfg))
+        if fit["cv_improvement_pct"] <= beat:
+            continue
+        judged = _judge_pair(fit, ca, cb, r, cfg, ca if lead_first else None)
+        if judged is not None and (best is None or fit["cv_improvement_pct"]
+                                   > best[0]["cv_improvement_pct"]):
+            best = (fit, *judged)
+    return best
+
+
+def _pair_row(best: tuple, k: int, cfg: dict, why: str, lead_row: dict | None) -> dict:
+    """The ranking row of a pair found jointly: its lead as the step, the partner in the
+    evidence (the next step)."""
+    fit, a, b, lead, params, partner, partner_params = best
+    ci = {name: float(h) for name, h in zip(a.linear + b.linear,
+                                            fit["ci95_half_width"].values())} \
+        if isinstance(fit["ci95_half_width"], dict) else {}
+    figures = _fit_figures(fit, cfg)
+    still = (lead_row or {}).get("standstill")
+    return {
+        "effect": lead.effect, "form": lead.form, "describe": lead.describe,
+        "parameters": _round(params), "accepted": True, "why": why.format(partner=partner.effect),
+        "plausible": True, "plausibility": "within the bounds", "uses": lead.uses,
+        "standstill": still,
+        **{key: figures[key] for key in ("cv_improvement_pct", "cv_t", "delta_bic")},
+        "evidence": {
+            **figures,
+            "cv": f"{k} time blocks, fitted jointly with {partner.effect}",
+            "ci95_half_width": _round({n: ci[n] for n in ci if n in params}),
+            "variants_searched": int(cfg["pair_variants"]) ** 2,
+            "plausibility": "within the bounds", "uses": lead.uses, "standstill": still,
+            "partner": {"effect": partner.effect, "form": partner.form,
+                        "describe": partner.describe, "parameters": _round(partner_params),
+                        "uses": partner.uses}},
+        "_cand": lead,
+    }
+
+
+def _pairable(row: dict) -> bool:
+    """A fitted single candidate whose variants can be crossed (no prior, no profile)."""
+    return "_fit" in row and not row["_cand"].custom
 
 
 def best_pair(ranked: list[dict], r: np.ndarray, k: int, cfg: dict) -> dict | None:
@@ -353,46 +527,83 @@ def best_pair(ranked: list[dict], r: np.ndarray, k: int, cfg: dict) -> dict | No
     crossed), for effects that hide each other (a missing load and an identified road load
     that absorbed it). The accepted pair's member with the larger marginal contribution is
     returned as the step (with the pair's parameters); the greedy loop finds the other."""
-    pool = [c for c in ranked if "_cand" in c and not c["_cand"].custom
+    pool = [c for c in ranked if _pairable(c)
             and not any(getattr(v, "vector", False) for v in c["_cand"].variants)]
     pool.sort(key=lambda c: -c["_fit"]["in_sample_improvement_pct"])
     pool = pool[:int(cfg["pair_top"])]
-    m = int(cfg["pair_variants"])
-    best = None
-    for i in range(len(pool)):
-        for j in range(i + 1, len(pool)):
-            ca, cb = pool[i]["_cand"], pool[j]["_cand"]
-            combos = _joint_preselect(ca.variants, cb.variants, r, m * m,
-                                      int(cfg["pair_max_combinations"]))
-            joint = Candidate(f"{ca.effect}+{cb.effect}", "pair", combos,
-                              ca.grid_parameters + cb.grid_parameters, None, "")
-            fit = fit_candidate(joint, r, k)
-            judged = _judge_pair(fit, ca, cb, r, cfg)
-            if judged is not None and (best is None or fit["cv_improvement_pct"]
-                                       > best[0]["cv_improvement_pct"]):
-                best = (fit, *judged)
-    if best is None:
-        return None
-    fit, a, b, lead, params, partner, partner_params = best
-    ci = {name: float(h) for name, h in zip(a.linear + b.linear,
-                                            fit["ci95_half_width"].values())} \
-        if isinstance(fit["ci95_half_width"], dict) else {}
-    figures = _fit_figures(fit, cfg)
-    return {
-        "effect": lead.effect, "form": lead.form, "describe": lead.describe,
-        "parameters": _round(params), "accepted": True,
-        "why": f"accepted jointly with {partner.effect} (no single candidate passed)",
-        "plausible": True, "plausibility": "within the bounds",
-        **{key: figures[key] for key in ("cv_improvement_pct", "cv_t", "delta_bic")},
-        "evidence": {
-            **figures,
-            "cv": f"{k} time blocks, fitted jointly with {partner.effect}",
-            "ci95_half_width": _round({n: ci[n] for n in ci if n in params}),
-            "variants_searched": m * m,
-            "plausibility": "within the bounds",
-            "partner": {"effect": partner.effect, "form": partner.form,
-                        "describe": partner.describe, "parameters": _round(partner_params)}},
-    }
+    pairs = [(pool[i]["_cand"], pool[j]["_cand"], -np.inf) for i in range(len(pool))
+             for j in range(i + 1, len(pool))]
+    best = _best_joint(pairs, r, k, cfg)
+    return None if best is None else _pair_row(
+        best, k, cfg, "accepted jointly with {partner} (no single candidate passed)", None)
+
+
+def standstill_choice(ranked: list[dict], r: np.ndarray, k: int, cfg: dict) -> None:
+    """Which crank load the standstill windows point to. At idle many crank loads are alike
+    (the engine turns at idle speed), so among the plausible ones they support
+    (:func:`standstill_evidence`) and fit about as well there (:func:`_best_at_standstill`)
+    the one that explains the whole drive best goes first:
+    fitted jointly with each of the ``pair_top`` best road forces (a road-load or mass
+    correction that is really there takes part of the drive's residual, and may pin the
+    crank load's own fit at 0; it cannot take the residual at idle), the pair beating the
+    road force alone; where no pair passes, by its own held-out improvement. It goes
+    before every other candidate (alone when it passes alone, else as the pair's lead, the
+    road force the next step); the others lose an acceptance that rested on the standstill
+    evidence alone. The pair is the step when the crank load does not pass alone on the
+    drive's figures and the road force takes at least ``min_cv_improvement_pct`` of what
+    the crank load leaves (:func:`_pair_adds`): its amplitude is then the one fitted beside
+    the road force, which the drive needs."""
+    supported = [c for c in ranked if _pairable(c) and _supported(c) and c["plausible"]]
+    if not supported:
+        return
+    fitting = _best_at_standstill(supported, cfg)
+    wheel = sorted((c for c in ranked if _pairable(c) and _wheel_side(c)
+                    and c["_fit"]["in_sample_improvement_pct"] > 0),
+                   key=lambda c: -c["_fit"]["in_sample_improvement_pct"])[:int(cfg["pair_top"])]
+    joints = [_best_joint([(s["_cand"], w["_cand"], w["cv_improvement_pct"]) for w in wheel],
+                          r, k, cfg, lead_first=True) for s in fitting]
+    if any(j is not None for j in joints):
+        score = [j[0]["cv_improvement_pct"] if j is not None else -np.inf for j in joints]
+    else:
+        score = [s["cv_improvement_pct"] for s in fitting]
+    best = int(np.argmax(score))
+    chosen, joint = fitting[best], joints[best]
+    _standstill_for_one(supported, chosen)
+    if joint is not None and not (chosen["accepted"] and not chosen["_weak"]) \
+            and _pair_adds(joint[0], chosen, cfg):
+        ranked.insert(0, _pair_row(joint, k, cfg, "accepted jointly with {partner}: the "
+                                   "standstill windows support it, the road force cannot act "
+                                   "there", chosen))
+    elif chosen["accepted"]:
+        ranked.remove(chosen)
+        ranked.insert(0, chosen)
+
+
+def _best_at_standstill(supported: list[dict], cfg: dict) -> list[dict]:
+    """The supported crank loads whose held-out SSE on the standstill windows is within
+    ``standstill_tie_factor`` of the smallest: the idle residual tells a constant load from a
+    clutch that cycles, but not one constant load from another."""
+    left = [max(1.0 - c["standstill"]["cv_improvement_pct"] / 100.0, 1e-6) for c in supported]
+    return [c for c, x in zip(supported, left) if x <= cfg["standstill_tie_factor"] * min(left)]
+
+
+def _standstill_for_one(supported: list[dict], chosen: dict) -> None:
+    """The supported crank loads other than ``chosen`` lose an acceptance that rested on the
+    standstill evidence: it is ``chosen``'s too."""
+    for c in supported:
+        if c is not chosen and c["_weak"] and c["accepted"]:
+            c["accepted"] = False
+            c["why"] = (f"{c['_weak']}; the standstill windows support {chosen['effect']} as "
+                        f"well (every crank load is alike at idle), which explains more of "
+                        f"the drive")
+
+
+def _pair_adds(joint_fit: dict, single: dict, cfg: dict) -> bool:
+    """The joint fit leaves at most 1 − ``min_cv_improvement_pct`` of the held-out SSE the
+    single candidate leaves."""
+    left_joint = 1.0 - joint_fit["cv_improvement_pct"] / 100.0
+    left_single = 1.0 - max(single["cv_improvement_pct"], 0.0) / 100.0
+    return left_joint <= (1.0 - cfg["min_cv_improvement_pct"] / 100.0) * left_single
 
 
 def _t_needed(improvement_pct: float, cfg: dict) -> float:
@@ -457,168 +668,251 @@ def _bounds_check(checks):
 def catalogue(lin: Linearisation, state, cfg) -> list:
     """The candidates (or a :func:`skipped` entry saying why one does not apply)."""
     cat = cfg["catalogue"]
-    ch = lin.channels
     bus = state.bus
-    mass = bus.road.mass_kg
     eta = float(np.mean(bus.gearbox.efficiencies)) * bus.gearbox.axle_efficiency
-    inf = np.inf
-    out: list = []
-
-    # cooling fan: engaged by FD fan drive state, else by a coolant switch point
-    fan_vars = []
-    state_ch = ch.get("fan_drive_state")
-    if state_ch is not None and np.isfinite(state_ch).any():
-        if np.nanmax(state_ch) >= 1:
-            base = {"n0_rpm": cat["fan_n0_rpm"], "engage_channel": "fan_drive_state",
-                    "on_above": 1.0}
-            share = round(float(np.nanmean(state_ch >= 1.0)), 4)
-            fan_vars.append(lin.variant("fan_cubic", {**base, "default_engaged_share": share},
-                                        ("power_w",), [0.0], [inf]))
-            if "fan_speed_rpm" in ch and np.nanmax(ch["fan_speed_rpm"]) > 0:
-                fan_vars.append(lin.variant("fan_cubic", {**base, "speed_channel": "fan_speed_rpm"},
-                                            ("power_w",), [0.0], [inf]))
-        fan_why = "FD SPN 1638: the fan never engaged"
-    else:
-        fan_why = "no FD fan state and no coolant temperature"
-        if "coolant_temp_degc" in ch:
-            for sw in cat["fan_coolant_switch_degc"]:
-                if np.nanmax(ch["coolant_temp_degc"]) >= sw:
-                    share = round(float(np.nanmean(ch["coolant_temp_degc"] >= sw)), 4)
-                    fan_vars.append(lin.variant(
-                        "fan_cubic", {"n0_rpm": cat["fan_n0_rpm"],
-                                      "engage_channel": "coolant_temp_degc", "on_above": sw,
-                                      "default_engaged_share": share},
-                        ("power_w",), [0.0], [inf]))
-            fan_why = "the coolant never reached a switch point"
-    if fan_vars:
-        def fan_power_at_max(p):
-            if p.get("speed_channel"):
-                return p["power_w"] * (np.nanmax(ch["fan_speed_rpm"]) / p["n0_rpm"]) ** 3
-            return p["power_w"]
-        out.append(Candidate("cooling_fan", "fan_cubic", fan_vars, 1 if len(fan_vars) > 1 else 0,
-                             _bounds_check([("fan power at its top speed (W)", fan_power_at_max,
-                                             0.0, cat["fan_max_power_w"])]),
-                             "P = P0 (n/n0)³ while engaged (FD fan state or coolant switch)"))
-    else:
-        out.append(skipped("cooling_fan", fan_why))
-
-    # A/C compressor: clutch cycling, duty at the drive's ambient
-    if "ambient_temp_degc" in ch and "time_s" in ch:
-        amb = float(np.nanmedian(ch["ambient_temp_degc"]))
-        ac_vars = _aircon_variants(lin, cat, amb, state.residual)
-        out.append(Candidate("aircon_compressor", "aircon_cycling", ac_vars, 3,
-                             _bounds_check([("A/C power (W)", lambda p: p["power_w"], 0.0,
-                                             cat["aircon_max_power_w"]),
-                                            ("ambient (°C)", lambda p: amb,
-                                             cat["aircon_min_ambient_degc"], inf)]),
-                             "P = P_max min(1, n/n_full) while the clutch is in (duty vs ambient, "
-                             "period, phase)"))
-    else:
-        out.append(skipped("aircon_compressor", "no ambient temperature (AMB SPN 171)"))
-
-    # air compressor: loaded where the reservoir pressure rises (AIR1 SPN 46) when the bus
-    # sends it, else after braking (a governor whose phase the noisy pedal can only guess)
-    pressure = ch.get("air_supply_pressure_kpa")
-    if pressure is not None and np.isfinite(pressure).sum() >= 2:
-        params = {"ref_rpm": cat["air_ref_rpm"], "pressure_channel": "air_supply_pressure_kpa",
-                  "pressure_window_s": cat["air_pressure_window_s"],
-                  "min_rise_kpa_per_s": cat["air_min_rise_kpa_per_s"]}
-        pre = _air_prepare(dict(ch), **params)
-        if pre[AIR_LOADED_CHANNEL].any():
-            params["default_loaded_share"] = round(float(pre[AIR_LOADED_CHANNEL].mean()), 4)
-            out.append(_air_candidate(lin, ch, cat, [lin.variant(
-                "air_compressor_governor", params, ("loaded_power_w", "unloaded_power_w"),
-                [0.0, 0.0], [inf, cat["air_max_unloaded_power_w"]], channels=pre)], 0,
-                "loaded where the reservoir pressure (AIR1 SPN 46) rises, ∝ n"))
-        else:
-            out.append(skipped("air_compressor", "the reservoir pressure (AIR1 SPN 46) never "
-                                                 "rises: no compressor loads"))
-    elif all(c in ch for c in ("brake_pedal_pct", "engine_speed_rpm", "time_s")):
-        air_vars = []
-        import itertools
-
-        for use, refill, leak in itertools.product(cat["air_use_bar_per_application"],
-                                                   cat["air_refill_bar_per_rev"],
-                                                   cat["air_leak_bar_per_s"]):
-            params = {"ref_rpm": cat["air_ref_rpm"], "use_bar_per_application": use,
-                      "leak_bar_per_s": leak, "refill_bar_per_rev": refill,
-                      "band_bar": cat["air_band_bar"],
-                      "pedal_deadband_pct": cat["air_pedal_deadband_pct"]}
-            pre = _air_prepare(dict(ch), **params)
-            if not pre[AIR_LOADED_CHANNEL].any():
-                continue
-            params["default_loaded_share"] = round(float(pre[AIR_LOADED_CHANNEL].mean()), 4)
-            air_vars.append(lin.variant("air_compressor_governor", params,
-                                        ("loaded_power_w", "unloaded_power_w"),
-                                        [0.0, 0.0], [inf, cat["air_max_unloaded_power_w"]],
-                                        channels=pre))
-        if air_vars:
-            out.append(_air_candidate(lin, ch, cat, air_vars, 3,
-                                      "loaded after brake use by a governor with hysteresis, ∝ n"))
-        else:
-            out.append(skipped("air_compressor", "the brake use never empties the reservoir "
-                                                 "to cut-in on any grid point"))
-    else:
-        out.append(skipped("air_compressor", "no brake pedal (EBC1 SPN 521) or engine speed"))
-
+    out: list = [fan_candidate(lin, cat), aircon_candidate(lin, cat, state.residual),
+                 air_candidate(lin, cat)]
     # road grade from the GPS/VDS altitude (only when the recording states no grade)
-    if "altitude_m" in ch:
-        out += grade_candidates(lin, cfg, eta, mass)
+    if "altitude_m" in lin.channels:
+        out += grade_candidates(lin, cfg, eta, bus.road.mass_kg)
     else:
         out.append(skipped("road_grade", "the cycle already has the recorded grade "
                                          "(VDS pitch or DEM), or there is no altitude"))
+    out += mass_candidates(lin, bus, eta, cfg)
+    out += constant_load_candidates(lin, cat)
+    out += road_load_candidates(lin, bus, eta, cat)
+    return out
 
-    # vehicle mass: one offset, and per stop-to-stop segment
-    need = ("acceleration_m_per_s2", "time_s")
-    if all(c in ch for c in need):
-        grade_ch = "cycle_grade"
-        chans = {**ch, grade_ch: lin.drive.cycle.grade}
-        mbase = {"efficiency": eta, "grade_channel": grade_ch, "rolling_f": bus.road.f,
-                 "rotating_mass_factor": bus.road.rotating_mass_factor, "segment_start_s": [0.0]}
-        lo, hi = cat["vehicle_mass_total_kg"]
-        out.append(Candidate("vehicle_mass", "road_force",
-                             [_mass_variant(lin, mbase, chans, [0.0])],
-                             0, _bounds_check([("mass of the bus with it (kg)",
-                                                lambda p: mass + p["segment_mass_kg"][0], lo, hi)]),
-                             "Δm (g (f cos θ + sin θ) + (1+e) a) v / η, one Δm for the drive"))
-        starts = stop_to_stop_segments(lin.drive, cat["min_segment_s"])
-        if len(starts) >= 3:
-            lo, hi = cat["vehicle_mass_total_kg"]
-            folds = interleaved_folds(lin.windows, lin.drive, int(cfg["cv_blocks"]),
-                                      cfg["window_s"])
-            seg_variant = _mass_variant(lin, mbase, chans, starts)
-            out.append(Candidate("passenger_mass", "road_force",
-                                 [seg_variant], 0,
-                                 _bounds_check([("lightest segment's mass (kg)",
-                                                 lambda p: mass + min(p["segment_mass_kg"]), lo, hi),
-                                                ("heaviest segment's mass (kg)",
-                                                 lambda p: mass + max(p["segment_mass_kg"]), lo, hi),
-                                                ("load change between segments (kg)",
-                                                 lambda p: max(p["segment_mass_kg"])
-                                                 - min(p["segment_mass_kg"]),
-                                                 0.0, cat["segment_mass_spread_kg"])]),
-                                 f"Δm per stop-to-stop segment ({len(starts)} segments)",
-                                 folds=folds,
-                                 extra={"cv": f"{cfg['cv_blocks']} folds of 10 s chunks "
-                                              "interleaved within the segments"}))
-            out[-1].custom = (lambda r, k, v=seg_variant, f=folds:
-                              segment_mass_fit(v, r, k, f, cat["segment_mass_sigma_kg"]))
-        else:
-            out.append(skipped("passenger_mass", "fewer than 3 stop-to-stop segments"))
 
-    # the simple ones: constant loads and road-load coefficients
-    out.append(Candidate("alternator_load", "constant_power",
-                         [lin.variant("constant_power", {}, ("power_w",), [-inf], [inf])], 0,
-                         _bounds_check([("power (W)", lambda p: p["power_w"], 0.0,
-                                         cat["alternator_max_power_w"])]),
-                         "a constant electrical load through the alternator"))
-    out.append(Candidate("idle_fuel_offset", "gated_power",
-                         [lin.variant("gated_power", {"channel": "vehicle_speed_m_per_s",
-                                                      "low": -1.0, "high": 0.05},
-                                      ("power_w",), [-inf], [inf])], 0,
-                         _bounds_check([("idle offset (W)", lambda p: abs(p["power_w"]), 0.0,
-                                         cat["idle_max_power_w"])]),
-                         "a constant offset while the bus stands"))
+# -- cooling fan ------------------------------------------------------------------------------
+def _sent(ch: dict, name: str) -> bool:
+    """The drive has channel ``name`` with a value somewhere."""
+    return name in ch and bool(np.isfinite(ch[name]).any())
+
+
+def fan_candidate(lin: Linearisation, cat: dict):
+    """The cooling fan from the most direct evidence the bus sends: the fan speed FD SPN 1639
+    (P = P0 (n_fan / n0)³, engaged or slipping as the speed says), else the fan drive state
+    FD SPN 977 (engaged at ≥ 1, the fan at a fixed ratio to the engine speed), else the
+    coolant temperature ET1 SPN 110 above a switch point (one variant per switch point)."""
+    ch = lin.channels
+    if _sent(ch, "fan_drive_state") and np.nanmax(ch["fan_drive_state"]) < 1:
+        return skipped("cooling_fan", "FD SPN 977: the fan never engaged")
+    if _sent(ch, "fan_speed_rpm") and np.nanmax(ch["fan_speed_rpm"]) > 0:
+        variants, uses = [_fan_speed_variant(lin, cat)], _fan_speed_uses(ch)
+    elif _sent(ch, "fan_drive_state"):
+        variants = [_fan_gated_variant(lin, cat, "fan_drive_state", 1.0)]
+        uses = ("FD SPN 977 fan drive state (engaged at ≥ 1); no FD SPN 1639 fan speed: "
+                "P ∝ (engine speed)³")
+    elif "coolant_temp_degc" in ch:
+        variants = [_fan_gated_variant(lin, cat, "coolant_temp_degc", sw)
+                    for sw in cat["fan_coolant_switch_degc"]
+                    if np.nanmax(ch["coolant_temp_degc"]) >= sw]
+        if not variants:
+            return skipped("cooling_fan", "no FD, and the coolant (ET1 SPN 110) never reached "
+                                          "a switch point")
+        uses = ("no FD (SPN 977/1639): engaged while the coolant (ET1 SPN 110) is above a "
+                "switch point, P ∝ (engine speed)³")
+    else:
+        return skipped("cooling_fan", "no FD fan state or speed and no coolant temperature")
+
+    def power_at_top(p):
+        top = np.nanmax(ch[p["speed_channel"]]) if p.get("speed_channel") else p["n0_rpm"]
+        return p["power_w"] * (top / p["n0_rpm"]) ** 3
+    return Candidate("cooling_fan", "fan_cubic", variants, 1 if len(variants) > 1 else 0,
+                     _bounds_check([("fan power at its top speed (W)", power_at_top, 0.0,
+                                     cat["fan_max_power_w"])]),
+                     "P = P0 (n/n0)³, n the fan speed (FD) or the engine's while engaged",
+                     uses=uses)
+
+
+def _fan_engaged(ch: dict) -> np.ndarray:
+    """Where the fan is engaged: FD SPN 977 ≥ 1, else (only SPN 1639) where the fan turns
+    at more than half its usual engaged ratio to the engine speed."""
+    if _sent(ch, "fan_drive_state"):
+        return np.nan_to_num(ch["fan_drive_state"], nan=0.0) >= 1.0
+    ratio = _fan_ratio(ch)
+    return ratio >= 0.5 * np.nanpercentile(ratio, 95)
+
+
+def _fan_ratio(ch: dict) -> np.ndarray:
+    n = np.asarray(ch["engine_speed_rpm"], float)
+    return np.where(n > 100.0, np.nan_to_num(ch["fan_speed_rpm"]) / np.maximum(n, 1.0), 0.0)
+
+
+def _fan_speed_variant(lin: Linearisation, cat: dict) -> Variant:
+    """P = P0 (n_fan / n0)³ with n_fan the FD SPN 1639 fan speed (a slipping fan's small
+    power included); for cycles without FD the engaged share and fan/engine speed ratio of
+    this drive."""
+    ch = lin.channels
+    on = _fan_engaged(ch)
+    share = round(float(np.mean(on)), 4)
+    ratio = round(float(np.median(_fan_ratio(ch)[on])) if on.any() else 1.0, 4)
+    params = {"n0_rpm": cat["fan_n0_rpm"], "speed_channel": "fan_speed_rpm",
+              "default_engaged_share": share, "default_speed_ratio": ratio}
+    return lin.variant("fan_cubic", params, ("power_w",), [0.0], [np.inf])
+
+
+def _fan_speed_uses(ch: dict) -> str:
+    state = (f"; FD SPN 977: engaged {100 * np.mean(_fan_engaged(ch)):.0f} % of the time"
+             if _sent(ch, "fan_drive_state") else "; no SPN 977 fan drive state")
+    return f"FD SPN 1639 fan speed: P ∝ (fan speed)³{state}"
+
+
+def _fan_gated_variant(lin: Linearisation, cat: dict, channel: str, on_above: float) -> Variant:
+    """P = P0 (n / n0)³ of the engine speed while ``channel`` ≥ ``on_above``."""
+    share = round(float(np.nanmean(lin.channels[channel] >= on_above)), 4)
+    return lin.variant("fan_cubic", {"n0_rpm": cat["fan_n0_rpm"], "engage_channel": channel,
+                                     "on_above": on_above, "default_engaged_share": share},
+                       ("power_w",), [0.0], [np.inf])
+
+
+# -- A/C compressor ---------------------------------------------------------------------------
+def aircon_candidate(lin: Linearisation, cat: dict, r: np.ndarray):
+    """The A/C compressor's clutch cycling; its duty at the drive's ambient temperature (AMB
+    SPN 171), implausible below ``aircon_min_ambient_degc``. Without AMB the duty is fitted
+    freely at ``aircon_assumed_ambient_degc`` and the ambient cannot be checked."""
+    ch = lin.channels
+    if "time_s" not in ch:
+        return skipped("aircon_compressor", "no time channel")
+    checks = [("A/C power (W)", lambda p: p["power_w"], 0.0, cat["aircon_max_power_w"])]
+    if _sent(ch, "ambient_temp_degc"):
+        amb = float(np.nanmedian(ch["ambient_temp_degc"]))
+        checks.append(("ambient (°C)", lambda p: amb, cat["aircon_min_ambient_degc"], np.inf))
+        uses = f"AMB SPN 171 ambient {amb:.1f} °C (the duty at it; below " \
+               f"{cat['aircon_min_ambient_degc']:g} °C no A/C runs)"
+    else:
+        amb = float(cat["aircon_assumed_ambient_degc"])
+        uses = ("no AMB SPN 171: the duty fitted freely (the ambient assumed "
+                f"{amb:g} °C, not checked)")
+    return Candidate("aircon_compressor", "aircon_cycling", _aircon_variants(lin, cat, amb, r),
+                     3, _bounds_check(checks),
+                     "P = P_max min(1, n/n_full) while the clutch is in (duty vs ambient, "
+                     "period, phase)", uses=uses)
+
+
+# -- air compressor ---------------------------------------------------------------------------
+def air_candidate(lin: Linearisation, cat: dict):
+    """The air compressor loaded where the reservoir pressure rises (AIR1 SPN 46) when the
+    bus sends it, else after braking (EBC1 SPN 521: a governor whose phase the noisy pedal
+    can only guess)."""
+    ch = lin.channels
+    pressure = ch.get("air_supply_pressure_kpa")
+    if pressure is not None and np.isfinite(pressure).sum() >= 2:
+        return _air_from_pressure(lin, cat)
+    if all(c in ch for c in ("brake_pedal_pct", "engine_speed_rpm", "time_s")):
+        return _air_from_brakes(lin, cat)
+    return skipped("air_compressor", "no AIR1 pressure, no brake pedal (EBC1 SPN 521) or "
+                                     "engine speed")
+
+
+def _air_from_pressure(lin: Linearisation, cat: dict):
+    ch = lin.channels
+    params = {"ref_rpm": cat["air_ref_rpm"], "pressure_channel": "air_supply_pressure_kpa",
+              "pressure_window_s": cat["air_pressure_window_s"],
+              "min_rise_kpa_per_s": cat["air_min_rise_kpa_per_s"]}
+    pre = _air_prepare(dict(ch), **params)
+    if not pre[AIR_LOADED_CHANNEL].any():
+        return skipped("air_compressor", "the reservoir pressure (AIR1 SPN 46) never rises: "
+                                         "no compressor loads")
+    params["default_loaded_share"] = round(float(pre[AIR_LOADED_CHANNEL].mean()), 4)
+    variant = lin.variant("air_compressor_governor", params, ("loaded_power_w",
+                                                              "unloaded_power_w"),
+                          [0.0, 0.0], [np.inf, cat["air_max_unloaded_power_w"]], channels=pre)
+    return _air_candidate(lin, ch, cat, [variant], 0,
+                          "loaded where the reservoir pressure (AIR1 SPN 46) rises, ∝ n",
+                          f"AIR1 SPN 46 reservoir pressure: loaded where it rises "
+                          f"({100 * params['default_loaded_share']:.0f} % of the time)")
+
+
+def _air_from_brakes(lin: Linearisation, cat: dict):
+    import itertools
+
+    ch = lin.channels
+    variants = []
+    for use, refill, leak in itertools.product(cat["air_use_bar_per_application"],
+                                               cat["air_refill_bar_per_rev"],
+                                               cat["air_leak_bar_per_s"]):
+        params = {"ref_rpm": cat["air_ref_rpm"], "use_bar_per_application": use,
+                  "leak_bar_per_s": leak, "refill_bar_per_rev": refill,
+                  "band_bar": cat["air_band_bar"],
+                  "pedal_deadband_pct": cat["air_pedal_deadband_pct"]}
+        pre = _air_prepare(dict(ch), **params)
+        if not pre[AIR_LOADED_CHANNEL].any():
+            continue
+        params["default_loaded_share"] = round(float(pre[AIR_LOADED_CHANNEL].mean()), 4)
+        variants.append(lin.variant("air_compressor_governor", params,
+                                    ("loaded_power_w", "unloaded_power_w"), [0.0, 0.0],
+                                    [np.inf, cat["air_max_unloaded_power_w"]], channels=pre))
+    if not variants:
+        return skipped("air_compressor", "the brake use never empties the reservoir to cut-in "
+                                         "on any grid point")
+    return _air_candidate(lin, ch, cat, variants, 3,
+                          "loaded after brake use by a governor with hysteresis, ∝ n",
+                          "no AIR1 SPN 46: loaded after brake use (EBC1 SPN 521) by a "
+                          "governor with hysteresis")
+
+
+# -- masses -----------------------------------------------------------------------------------
+def mass_candidates(lin: Linearisation, bus, eta: float, cfg: dict) -> list:
+    """Vehicle mass: one offset for the drive, and one per stop-to-stop segment."""
+    cat = cfg["catalogue"]
+    ch = lin.channels
+    if not all(c in ch for c in ("acceleration_m_per_s2", "time_s")):
+        return []
+    mass = bus.road.mass_kg
+    grade_ch = "cycle_grade"
+    chans = {**ch, grade_ch: lin.drive.cycle.grade}
+    mbase = {"efficiency": eta, "grade_channel": grade_ch, "rolling_f": bus.road.f,
+             "rotating_mass_factor": bus.road.rotating_mass_factor, "segment_start_s": [0.0]}
+    lo, hi = cat["vehicle_mass_total_kg"]
+    uses = "acceleration, grade and speed of the drive (a wheel force: nothing at standstill)"
+    out = [Candidate("vehicle_mass", "road_force", [_mass_variant(lin, mbase, chans, [0.0])],
+                     0, _bounds_check([("mass of the bus with it (kg)",
+                                        lambda p: mass + p["segment_mass_kg"][0], lo, hi)]),
+                     "Δm (g (f cos θ + sin θ) + (1+e) a) v / η, one Δm for the drive",
+                     uses=uses)]
+    starts = stop_to_stop_segments(lin.drive, cat["min_segment_s"])
+    if len(starts) < 3:
+        return out + [skipped("passenger_mass", "fewer than 3 stop-to-stop segments")]
+    folds = interleaved_folds(lin.windows, lin.drive, int(cfg["cv_blocks"]), cfg["window_s"])
+    seg_variant = _mass_variant(lin, mbase, chans, starts)
+    seg = Candidate("passenger_mass", "road_force", [seg_variant], 0,
+                    _bounds_check([("lightest segment's mass (kg)",
+                                    lambda p: mass + min(p["segment_mass_kg"]), lo, hi),
+                                   ("heaviest segment's mass (kg)",
+                                    lambda p: mass + max(p["segment_mass_kg"]), lo, hi),
+                                   ("load change between segments (kg)",
+                                    lambda p: max(p["segment_mass_kg"])
+                                    - min(p["segment_mass_kg"]),
+                                    0.0, cat["segment_mass_spread_kg"])]),
+                    f"Δm per stop-to-stop segment ({len(starts)} segments)", folds=folds,
+                    extra={"cv": f"{cfg['cv_blocks']} folds of 10 s chunks interleaved "
+                                 "within the segments"}, uses=uses)
+    seg.custom = (lambda r, k, v=seg_variant, f=folds:
+                  segment_mass_fit(v, r, k, f, cat["segment_mass_sigma_kg"], dm_lags(cfg)))
+    return out + [seg]
+
+
+# -- constant loads ---------------------------------------------------------------------------
+def constant_load_candidates(lin: Linearisation, cat: dict) -> list:
+    """An alternator's constant load, an idle fuel offset and a cold engine's friction."""
+    ch = lin.channels
+    inf = np.inf
+    out = [Candidate("alternator_load", "constant_power",
+                     [lin.variant("constant_power", {}, ("power_w",), [-inf], [inf])], 0,
+                     _bounds_check([("power (W)", lambda p: p["power_w"], 0.0,
+                                     cat["alternator_max_power_w"])]),
+                     "a constant electrical load through the alternator",
+                     uses="engine speed (a constant crank load while the engine runs)"),
+           Candidate("idle_fuel_offset", "gated_power",
+                     [lin.variant("gated_power", {"channel": "vehicle_speed_m_per_s",
+                                                  "low": -1.0, "high": 0.05},
+                                  ("power_w",), [-inf], [inf])], 0,
+                     _bounds_check([("idle offset (W)", lambda p: abs(p["power_w"]), 0.0,
+                                     cat["idle_max_power_w"])]),
+                     "a constant offset while the bus stands",
+                     uses="vehicle speed CCVS SPN 84 ≈ 0")]
     if "coolant_temp_degc" in ch and np.nanmin(ch["coolant_temp_degc"]) < 70.0:
         cold = [lin.variant("gated_power", {"channel": "coolant_temp_degc", "low": -100.0,
                                             "high": T}, ("power_w",), [0.0], [inf])
@@ -627,54 +921,119 @@ def catalogue(lin: Linearisation, state, cfg) -> list:
                              _bounds_check([("extra friction power (W)",
                                              lambda p: p["power_w"], 0.0,
                                              cat["idle_max_power_w"] * 2)]),
-                             "extra friction while the coolant is below a temperature"))
+                             "extra friction while the coolant is below a temperature",
+                             uses="coolant temperature ET1 SPN 110"))
     else:
         out.append(skipped("cold_engine", "the engine is warm (coolant ≥ 70 °C) throughout"))
-    rho = bus.ambient.air_density_kg_per_m3
-    road = bus.road
-    # Plausibility of the bus's resulting coefficient (identified or assumed + the fit).
-    for name, key, label, scale, now, bounds in (
-            ("rolling_resistance", "constant_n", "f", 1.0 / (mass * G_M_PER_S2), road.f,
-             cat["rolling_f"]),
-            ("aero_drag", "quadratic_n_s2_per_m2", "Cd A (m²)", 2.0 / rho,
-             road.cd * road.frontal_area_m2 + 2.0 * mass * road.w_s2_per_m2 * G_M_PER_S2 / rho,
-             cat["drag_cda_m2"]),
-            ("rotating_inertia", "inertial_mass_kg", "e", 1.0 / mass,
-             road.rotating_mass_factor, cat["rotating_share"])):
-        lo, hi = bounds
-        out.append(Candidate(name, "road_force",
-                             [lin.variant("road_force", {"efficiency": eta}, (key,), [-inf],
-                                          [inf])], 0,
-                             _bounds_check([(f"{label} of the bus with it",
-                                             lambda p, k=key, s=scale, b=now: b + p[k] * s,
-                                             lo, hi)]),
-                             f"road-load term {key}"))
-    # the road-load equation's three coefficients together (what a cumulative-fuel road-load
-    # fit may have bent to absorb a load it could not see): plausible as the bus's totals
-    speeds = np.linspace(*cat["road_load_check_speeds_m_per_s"], 8)
-    mg = mass * G_M_PER_S2
-    base_n = (mg * (road.f + road.k_s_per_m * speeds + road.w_s2_per_m2 * speeds ** 2)
-              + 0.5 * rho * road.cd * road.frontal_area_m2 * speeds ** 2)
+    return out
 
-    def f_equivalent(p):
-        """The bus's road load with the correction, as F(v)/(m g), worst over the speeds."""
-        f_eq = (base_n + p["constant_n"] + p["linear_n_s_per_m"] * speeds
-                + p["quadratic_n_s2_per_m2"] * speeds ** 2) / mg
-        lo, hi = cat["road_load_f_equivalent"]
-        return float(f_eq[np.argmax(np.maximum(lo - f_eq, f_eq - hi))])
+
+# -- road load --------------------------------------------------------------------------------
+class RoadForce:
+    """The bus's road force F(v) = m g (f + k v + w v²) + ρ/2 Cd A v² (N, level road, the
+    bus model's road-load equation) with a correction ΔF = c0 + c1 v + c2 v², over the
+    drive's speeds 0 … v_max (the highest recorded CCVS SPN 84 speed)."""
+
+    def __init__(self, bus, v_max_m_per_s: float, cat: dict) -> None:
+        road = bus.road
+        self.mg = road.mass_kg * G_M_PER_S2
+        self.rho = bus.ambient.air_density_kg_per_m3
+        self.road = road
+        v_max = float(v_max_m_per_s)
+        self.speeds = np.linspace(0.0, max(v_max, 1.0), int(cat["road_load_sign_points"]))
+        self.check_speeds = np.linspace(*cat["road_load_check_speeds_m_per_s"], 8)
+
+    def force_n(self, v: np.ndarray, p: dict) -> np.ndarray:
+        """The bus's road force with the correction ``p`` at speeds ``v`` (m/s), N."""
+        r = self.road
+        return (self.mg * (r.f + r.k_s_per_m * v + r.w_s2_per_m2 * v ** 2)
+                + 0.5 * self.rho * r.cd * r.frontal_area_m2 * v ** 2
+                + p.get("constant_n", 0.0) + p.get("linear_n_s_per_m", 0.0) * v
+                + p.get("quadratic_n_s2_per_m2", 0.0) * v ** 2)
+
+    def least_force_n(self, p: dict) -> float:
+        """The smallest road force over 0 … v_max with the correction, N: below 0 the "road
+        load" pushes the bus (a negative constant force does this at standstill)."""
+        return float(np.min(self.force_n(self.speeds, p)))
+
+    def fall_share(self, p: dict) -> float:
+        """The largest fall of the road force with the correction as the speed rises over
+        0 … v_max, as a share of the force before the fall: 0 for a road load (f, k, w,
+        Cd A ≥ 0 make it rise with speed); a crank load P seen at the wheel is P/v, which
+        falls."""
+        force = self.force_n(self.speeds, p)
+        before = np.maximum.accumulate(force)
+        return float(np.max((before - force) / np.maximum(np.abs(before), 1e-9)))
+
+    def sign_check(self) -> tuple:
+        return (f"least road force of the bus with it over 0-{self.speeds[-1]:.0f} m/s (N)",
+                self.least_force_n, 0.0, np.inf)
+
+    def fall_check(self, cat: dict) -> tuple:
+        return (f"fall of the road force with rising speed over 0-{self.speeds[-1]:.0f} m/s "
+                "(share)", self.fall_share, 0.0, cat["road_load_max_fall_share"])
+
+
+def road_load_candidates(lin: Linearisation, bus, eta: float, cat: dict) -> list:
+    """Corrections of the road-load coefficients: rolling (c0), drag (c2), rotating inertia
+    and the road-load equation's three together, each judged by :func:`road_load_checks`."""
+    rf = RoadForce(bus, np.nanmax(lin.channels["vehicle_speed_m_per_s"]), cat)
+    uses = "vehicle speed CCVS SPN 84 (a wheel force: nothing at standstill)"
+    out = []
+    for name, key in (("rolling_resistance", "constant_n"), ("aero_drag", "quadratic_n_s2_per_m2"),
+                      ("rotating_inertia", "inertial_mass_kg")):
+        out.append(Candidate(name, "road_force",
+                             [lin.variant("road_force", {"efficiency": eta}, (key,),
+                                          [-np.inf], [np.inf])], 0,
+                             road_load_checks(name, rf, cat), f"road-load term {key}",
+                             uses=uses))
     out.append(Candidate(
         "road_load", "road_force",
         [lin.variant("road_force", {"efficiency": eta},
                      ("constant_n", "linear_n_s_per_m", "quadratic_n_s2_per_m2"),
-                     [-inf] * 3, [inf] * 3)], 0,
-        _bounds_check([("road load F(v)/(m g) of the bus with it", f_equivalent,
-                        *cat["road_load_f_equivalent"])]),
-        "ΔF = c0 + c1 v + c2 v² (the road-load equation's coefficients)"))
+                     [-np.inf] * 3, [np.inf] * 3)], 0, road_load_checks("road_load", rf, cat),
+        "ΔF = c0 + c1 v + c2 v² (the road-load equation's coefficients)", uses=uses))
     return out
 
 
+def road_load_checks(name: str, rf: RoadForce, cat: dict):
+    """The plausibility check of a road-load correction (a :func:`_bounds_check`): the
+    bus's road force with it may not turn negative over 0 … v_max (a negative constant force
+    makes it push the bus at standstill) nor fall with rising speed by more than
+    ``road_load_max_fall_share`` (:meth:`RoadForce.fall_share`: the P/v of a crank load);
+    the coefficient it corrects stays within its
+    class bounds (f ``rolling_f``, Cd A ``drag_cda_m2``, e ``rotating_share``); the three
+    together (``road_load``) also keep their quadratic term ≥ ``road_load_min_quadratic_
+    n_s2_per_m2`` (a negative one bends the road load into P/v, the shape of a crank load
+    seen at the wheel) and F(v)/(m g) within ``road_load_f_equivalent`` at
+    ``road_load_check_speeds_m_per_s``."""
+    road = rf.road
+    if name == "road_load":
+        def f_equivalent(p):
+            """The bus's road load with the correction, as F(v)/(m g), worst over the speeds."""
+            f_eq = rf.force_n(rf.check_speeds, p) / rf.mg
+            lo, hi = cat["road_load_f_equivalent"]
+            return float(f_eq[np.argmax(np.maximum(lo - f_eq, f_eq - hi))])
+        return _bounds_check([rf.sign_check(), rf.fall_check(cat),
+                              ("quadratic term of the correction (N s²/m²)",
+                               lambda p: p["quadratic_n_s2_per_m2"],
+                               cat["road_load_min_quadratic_n_s2_per_m2"], np.inf),
+                              ("road load F(v)/(m g) of the bus with it", f_equivalent,
+                               *cat["road_load_f_equivalent"])])
+    key, label, scale, now, bounds = {
+        "rolling_resistance": ("constant_n", "f", 1.0 / rf.mg, road.f, cat["rolling_f"]),
+        "aero_drag": ("quadratic_n_s2_per_m2", "Cd A (m²)", 2.0 / rf.rho,
+                      road.cd * road.frontal_area_m2 + 2.0 * road.w_s2_per_m2 * rf.mg / rf.rho,
+                      cat["drag_cda_m2"]),
+        "rotating_inertia": ("inertial_mass_kg", "e", G_M_PER_S2 / rf.mg,
+                             road.rotating_mass_factor, cat["rotating_share"])}[name]
+    checks = [rf.sign_check(), rf.fall_check(cat)] if name != "rotating_inertia" else []
+    return _bounds_check(checks + [(f"{label} of the bus with it",
+                                    lambda p: now + p[key] * scale, *bounds)])
+
+
 def _air_candidate(lin: Linearisation, ch: dict, cat: dict, variants: list, grid: int,
-                   describe: str) -> Candidate:
+                   describe: str, uses: str) -> Candidate:
     """The air compressor's candidate over its variants, judged on its loaded power and the
     share of the running time it is loaded."""
     keys = ("use_bar_per_application", "leak_bar_per_s", "refill_bar_per_rev", "band_bar",
@@ -688,7 +1047,7 @@ def _air_candidate(lin: Linearisation, ch: dict, cat: dict, variants: list, grid
                      _bounds_check([("loaded power (W)", lambda p: p["loaded_power_w"], 0.0,
                                      cat["air_max_loaded_power_w"]),
                                     ("share of the time loaded", loaded_share, 0.0,
-                                     cat["air_max_loaded_share"])]), describe)
+                                     cat["air_max_loaded_share"])]), describe, uses=uses)
 
 
 def grade_candidates(lin: Linearisation, cfg: dict, eta: float, mass: float) -> list:
@@ -841,14 +1200,14 @@ def fused_grade_fit(lin: Linearisation, r: np.ndarray, k: int, dist: np.ndarray,
             "ci95_half_width": {"grade_profile_mean": half},
             "sse_before": sse0, "sse_after": sse1,
             "in_sample_improvement_pct": 100.0 * (1 - sse1 / sse0),
-            "cv_improvement_pct": 100.0 * float(gain.sum()) / sse0, "cv_t": diebold_mariano(r, pred),
-            "cv_fold_gain": gain.tolist(),
+            "cv_improvement_pct": 100.0 * float(gain.sum()) / sse0,
+            "cv_t": diebold_mariano(r, pred, dm_lags(lin.cfg)), "cv_fold_gain": gain.tolist(),
             "delta_bic": float(n * math.log(max(sse1, 1e-12) / sse0) + edf * math.log(n)),
-            "fit": fit, "effective_parameters": edf}
+            "fit": fit, "cv_pred": pred, "effective_parameters": edf}
 
 
 def segment_mass_fit(v: Variant, r: np.ndarray, k: int, folds: np.ndarray,
-                     sigma_kg: float) -> dict:
+                     sigma_kg: float, lags: int = 10) -> dict:
     """Masses per stop-to-stop segment as random effects around a common mass: Δm_s = μ + u_s,
     u_s ~ N(0, ``sigma_kg``²) (passengers boarding and alighting), μ free; the Gaussian
     (Tikhonov) least squares of the linearised fuel residual, noise from its white-noise
@@ -886,9 +1245,9 @@ def segment_mass_fit(v: Variant, r: np.ndarray, k: int, folds: np.ndarray,
             "ci95_vector": half, "sse_before": sse0, "sse_after": sse1,
             "in_sample_improvement_pct": 100.0 * (1 - sse1 / sse0) if sse0 > 0 else 0.0,
             "cv_improvement_pct": 100.0 * float(gain.sum()) / sse0 if sse0 > 0 else 0.0,
-            "cv_t": diebold_mariano(r, pred), "cv_fold_gain": gain.tolist(),
+            "cv_t": diebold_mariano(r, pred, lags), "cv_fold_gain": gain.tolist(),
             "delta_bic": float(n * math.log(max(sse1, 1e-12) / sse0) + edf * math.log(n)),
-            "fit": fit, "effective_parameters": edf}
+            "fit": fit, "cv_pred": pred, "effective_parameters": edf}
 
 
 def _mass_variant(lin: Linearisation, base: dict, chans: dict, starts) -> Variant:
@@ -1015,7 +1374,7 @@ def refit_amplitudes(effects: list[Effect], drive, windows, state, cfg) -> list[
             unit = {**e.parameters, **_zeroed(e), name: 1.0}
             cols.append(lin.features(Effect("unit", e.form, unit).power_w(lin.n, lin.channels)))
             index.append((j, name, None))
-            lo.append(-float(value) if nonneg else -np.inf)
+            lo.append(_refit_lower_bound(e, name, value, nonneg, cfg["catalogue"]))
     if not cols:
         return effects
     X = np.column_stack(cols)
@@ -1029,6 +1388,18 @@ def refit_amplitudes(effects: list[Effect], drive, windows, state, cfg) -> list[
             value = [float(f"{x + d:.6g}") if k == i else x for k, x in enumerate(value)]
         out[j] = replace(out[j], parameters={**out[j].parameters, name: value})
     return out
+
+
+def _refit_lower_bound(e: Effect, name: str, value: float, nonneg: bool, cat: dict) -> float:
+    """How far the re-fit may lower an amplitude: to 0 for a load, and for the road-load
+    equation's three coefficients together no quadratic term below
+    ``road_load_min_quadratic_n_s2_per_m2`` (:func:`road_load_checks`); else freely."""
+    if nonneg:
+        return -float(value)
+    three = {"constant_n", "linear_n_s_per_m", "quadratic_n_s2_per_m2"} <= set(e.parameters)
+    if name == "quadratic_n_s2_per_m2" and three:
+        return min(0.0, float(cat["road_load_min_quadratic_n_s2_per_m2"]) - float(value))
+    return -np.inf
 
 
 def _is_profile(e: Effect) -> bool:

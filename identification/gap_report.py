@@ -86,6 +86,16 @@ def _fmt(v) -> str:
     return "" if v is None else str(v)
 
 
+def _standstill(still: dict | None) -> str:
+    """A ranking row's standstill evidence in a cell: held-out %, t, supported or why not."""
+    if not still:
+        return ""
+    if "cv_improvement_pct" not in still:
+        return still.get("why", "")
+    return (f"{still['cv_improvement_pct']:.1f} % (t {still['cv_t']:.1f}, {still['windows']} "
+            f"windows){' supported' if still['supported'] else ''}")
+
+
 def write_html(out: Path, report: dict, drive, windows, measured_w, baseline, final) -> Path:
     plots = _plots(out, drive, windows, measured_w, baseline, final)
     m = lambda d: (f"RMSE {d['fuel_rate_rmse_g_per_h']:.0f} g/h, cumulative "  # noqa: E731
@@ -103,7 +113,8 @@ def write_html(out: Path, report: dict, drive, windows, measured_w, baseline, fi
              "t": s["evidence"]["cv_t"], "ΔBIC": s["evidence"]["delta_bic"],
              "RMSE after g/h": s["after"]["fuel_rate_rmse_g_per_h"],
              "cumulative after %": s["after"]["cumulative_fuel_error_pct"],
-             "fits s": s["timings_s"]["candidate_fits"]} for s in report["steps"]]
+             "fits s": s["timings_s"]["candidate_fits"],
+             "evidence used": s["evidence"].get("uses", "")} for s in report["steps"]]
     parts.append(_table(rows, list(rows[0]) if rows else ["step"]))
     for st in report["steps"]:
         if "refit" in st:
@@ -120,8 +131,9 @@ def write_html(out: Path, report: dict, drive, windows, measured_w, baseline, fi
         parts.append(f"<h2>Candidate ranking, step {k}</h2>")
         if f"gap/ranking_{k}.png" in ranking_plots:
             parts.append(f"<img src='gap/ranking_{k}.png'>")
-        parts.append(_table(ranking, ["effect", "accepted", "cv_improvement_pct", "cv_t",
-                                      "delta_bic", "why", "parameters"]))
+        rows = [{**c, "standstill": _standstill(c.get("standstill"))} for c in ranking]
+        parts.append(_table(rows, ["effect", "accepted", "cv_improvement_pct", "cv_t",
+                                   "delta_bic", "standstill", "why", "uses", "parameters"]))
     for key, title in (("regimes_before", "Residual by regime and band, before"),
                        ("regimes_after", "Residual by regime and band, after")):
         parts.append(f"<h2>{title}</h2>")

@@ -282,7 +282,7 @@ def plot_cv(out: Path, path: Path, dpi: int) -> str | None:
         return None
     plt = _figure()
     fig, ax = plt.subplots(figsize=(7, 4))
-    ax.hist(values, bins=40, color="tab:purple")
+    ax.hist(values, bins=40, color="tab:purple", histtype="stepfilled")
     ax.axvline(0, color="k", lw=0.5)
     ax.set(xlabel=column, ylabel="bins", title=f"Fuel map cross-validation: {column} "
            f"(median |x| {np.median(np.abs(values)):.3g})")
@@ -305,7 +305,7 @@ def plot_gears(out: Path, path: Path, dpi: int) -> str | None:
         return None
     plt = _figure()
     fig, ax = plt.subplots(figsize=(7, 4))
-    ax.hist(values, bins=400, color="tab:grey")
+    ax.hist(values, bins=400, color="tab:grey", histtype="stepfilled")  # one polygon, not 400 bars
     drive = read_stage_json(out / "driveline" / "driveline.json") or {}
     for row in (drive.get("identified") or {}).get("gear_ratios") or []:
         if isinstance(row, dict) and isinstance(row.get("ratio"), (int, float)):

@@ -132,8 +132,8 @@ def run_stage(parser, stage: Stage, recording: Path, out: Path, config: str | No
               dem: Path | None = None) -> dict:
     """Run one stage through its command; its output goes to OUT/logs/<stage>.txt."""
     argv = (["--config", config] if config else []) + stage.argv(recording, out)
-    if stage.name == "road":
-        argv += _road_options(recording, dem)
+    if stage.name == "road" or (stage.name == "converter" and dem is not None):
+        argv += _road_options(recording, dem)  # converter: the DEM grade for its force balance
     log_file = out / "logs" / f"{stage.name}.txt"
     buffer = io.StringIO()
     start = time.perf_counter()
@@ -240,7 +240,7 @@ STAGE_SETTINGS = {
     "torque": ("identification.torque", "identification.assumed"),
     "fuelmap": ("identification.fuelmap",),
     "driveline": ("identification.driveline", "identification.assumed"),
-    "converter": ("identification.converter", "identification.assumed"),
+    "converter": ("identification.converter", "identification.assumed", "identification.road"),
     "maps": ("identification.maps", "identification.assumed"),
     "road": ("identification.road",),
     "roadload": ("identification.roadload", "identification.assumed"),

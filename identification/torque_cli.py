@@ -10,7 +10,9 @@ from acquisition.settings import Settings
 def torque_command(sub) -> None:
     p = sub.add_parser("torque", help="identify the full-load and motoring curves",
                        description="Full-load curve (upper envelope of the map torque at full "
-                                   "pedal, checked against the EC1 torque-curve points) and "
+                                   "pedal, checked against the EC1 torque-curve points, on the "
+                                   "indicated or brake basis the data show; EC1 carries it "
+                                   "beyond the measured speeds) and "
                                    "motoring curve (EEC3 friction, checked at fuel cut), each "
                                    "with the speed range the data support.")
     p.add_argument("aligned", type=Path, help="aligned.parquet (aligned.json beside it)")
@@ -38,6 +40,8 @@ def summary(doc: dict) -> str:
         sup = fl["supported_rpm"]
         where = f"{sup[0]:.0f}-{sup[1]:.0f} rpm measured" if sup else "none measured"
         lines.append(f"  full load: max {max(fl['torque_nm']):.0f} N m, {where} ({fl['source']})")
+        if (fl.get("ec1") or {}).get("basis"):
+            lines.append(f"    EC1 basis {fl['ec1']['decision']}")
         for c in fl["ec1_check"]:
             if c["diff_pct"] is not None:
                 lines.append(f"    EC1 {c['speed_rpm']:.0f} rpm: {c['ec1_nm']:.0f} N m, "

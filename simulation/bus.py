@@ -17,7 +17,8 @@ Besides those a bus file may hold:
 * ``[provenance]`` — where each value came from (strings; kept for reports, not used by the
   model);
 * ``[synth]`` — what the synthetic bus sends differently from pipeline.toml ``[synth]``
-  (source addresses, message periods, axle load shares, EC1 reference torque; see
+  (source addresses, message periods, axle load shares, EC1 reference torque, the basis of
+  EC1's torque-curve points and fields sent as given; see
   :data:`simulation.synth.BUS_SYNTH_KEYS`);
 * ``[truth_engine]`` — the parameters of the truth engine its maps were made from
   (:class:`simulation.truth_engine.TruthEngineParameters`).
@@ -409,6 +410,9 @@ def write_artic18_maps(folder: str | Path = BUSES_DIR / "artic18") -> dict[str, 
 
 
 if __name__ == "__main__":
+    from simulation.random_bus import write_generic_converter
+
     for writer in (write_city12_maps, write_artic18_maps):
         for kind, file in writer().items():
             print(f"{kind}: {file}")
+    print(f"generic converter ([identification.assumed]): {write_generic_converter()}")

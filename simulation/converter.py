@@ -248,3 +248,46 @@ def typical_artic_bus_converter() -> ConverterCurve:
     mp = np.array([560.0, 558.0, 555.0, 549.0, 540.0, 526.0, 505.0, 470.0, 425.0, 370.0,
                    290.0, 170.0, 0.0, -80.0, -260.0, -560.0, -980.0, -1500.0, -2200.0])
     return ConverterCurve(nu, np.round(mu, 6), mp)
+
+
+#: Speed ratios of :func:`parametric_converter`'s table (the coupling point is added):
+#: every 0.1 to 0.9, 0.95 and 1 in drive; in overrun 1.1 and every 0.25 from 1.25 (with
+#: coarser rows the linear interpolation of MP1000 lets MP1000/ν² rise within a row).
+PARAMETRIC_DRIVE_NU = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 1.0)
+PARAMETRIC_OVERRUN_NU = (1.1, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5, 2.75, 3.0)
+
+
+def parametric_converter(stall_torque_ratio: float, coupling_speed_ratio: float,
+                         torque_ratio_exponent: float, overrun_torque_ratio: float,
+                         stall_mp1000_nm: float, capacity_exponent_a: float,
+                         capacity_exponent_b: float, overrun_capacity: float,
+                         overrun_growth: float) -> ConverterCurve:
+    """A converter characteristic from nine shape parameters (the random truth buses'
+    converters, :mod:`simulation.random_bus`, and the generic converter of
+    ``[identification.assumed]``); busmap's parametrisation, shaped like VDI 2153's curves.
+
+    Torque ratio, dimensionless: μ = 1 + (μ0 − 1)(1 − ν/ν_c)^p up to the coupling point ν_c
+    (p = 1 a straight fall, p > 1 a sag that meets μ = 1 tangentially), μ = 1 (a fluid
+    coupling) from ν_c to 1, ``overrun_torque_ratio`` above 1.
+
+    Capacity, N m at 1000 rpm pump speed: MP1000 = MP0 (1 − ν^a)^b from stall to 0 at ν = 1
+    (a ≈ 5.5, b ≈ 0.69 fit :func:`typical_city_bus_converter` within 2.3 % of MP0, a ≈ 4.1,
+    b ≈ 0.66 :func:`typical_artic_bus_converter` within 3 %); in overrun (ν > 1)
+    −MP0 o (ν − 1)(1 + g (ν − 1)²), which for g ≥ 0.08 keeps MP1000/ν² falling, so that
+    every inverse problem has one solution (:meth:`TorqueConverter.check_monotone`).
+    """
+    nu_c = float(coupling_speed_ratio)
+    if not (0.0 < nu_c < 1.0 and stall_torque_ratio > 1.0 and stall_mp1000_nm > 0):
+        raise ValueError("need 0 < coupling_speed_ratio < 1, stall_torque_ratio > 1, "
+                         "stall_mp1000_nm > 0")
+    drive = [x for x in PARAMETRIC_DRIVE_NU if abs(x - nu_c) >= 0.01]
+    nu = np.array(sorted(drive + [round(nu_c, 4)]) + list(PARAMETRIC_OVERRUN_NU))
+    x = np.clip(nu / nu_c, 0.0, 1.0)
+    mu = 1.0 + (stall_torque_ratio - 1.0) * (1.0 - x) ** torque_ratio_exponent
+    mu[nu > 1.0] = overrun_torque_ratio
+    forward = np.clip(nu, 0.0, 1.0)
+    mp = stall_mp1000_nm * (1.0 - forward ** capacity_exponent_a) ** capacity_exponent_b
+    over = np.maximum(nu - 1.0, 0.0)
+    mp = np.where(nu > 1.0, -stall_mp1000_nm * overrun_capacity * over
+                  * (1.0 + overrun_growth * over ** 2), mp)
+    return ConverterCurve(nu, np.round(mu, 6), np.round(mp, 3))

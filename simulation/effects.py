@@ -23,7 +23,10 @@ compressor, grade and mass forms this way). Nothing is done by an effect's *name
 """
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any, Callable
 
 import numpy as np
@@ -46,6 +49,9 @@ class Form:
     #: ``prepare(channels, **parameters) -> channels``: derived channels computed once over
     #: the whole trace (a state such as a reservoir's), before the power is evaluated.
     prepare: Callable[..., dict] | None = None
+    #: ``stepper(channels, **parameters) -> f(i, n)``: the same power on floats, for the
+    #: per-step loop of a simulation (optional; without it ``power_w`` is called per step).
+    stepper: Callable[..., Callable[[int, float], float]] | None = None
 
 
 #: The form registry, by name (see :func:`register_form`).
@@ -54,11 +60,12 @@ FORMS: dict[str, Form] = {}
 
 def register_form(name: str, power_w: Callable[..., np.ndarray], *, required=(), optional=(),
                   check: Callable[[dict], None] | None = None,
-                  prepare: Callable[..., dict] | None = None) -> Form:
+                  prepare: Callable[..., dict] | None = None,
+                  stepper: Callable[..., Callable[[int, float], float]] | None = None) -> Form:
     """Add a form to :data:`FORMS` (a name already there is replaced) and return it."""
     form = Form(name, tuple(required), tuple(optional), power_w, check,
                 (power_w.__doc__ or "").strip().splitlines()[0] if power_w.__doc__ else "",
-                prepare)
+                prepare, stepper)
     FORMS[name] = form
     return form
 
@@ -68,6 +75,21 @@ def _running(engine_speed_rpm) -> np.ndarray:
 
 
 def _table_of(speed_rpm, values, label: str) -> tuple[np.ndarray, np.ndarray]:
+    if np.ndim(speed_rpm) == 1 and np.ndim(values) == 1:
+        # A per-step loop asks for the same table at every step: check it once.
+        return _checked_table(tuple(map(float, speed_rpm)), tuple(map(float, values)), label)
+    return _check_table_values(speed_rpm, values, label)
+
+
+@lru_cache(maxsize=256)
+def _checked_table(speed_rpm: tuple, values: tuple, label: str) -> tuple[np.ndarray, np.ndarray]:
+    x, y = _check_table_values(speed_rpm, values, label)
+    x.setflags(write=False)
+    y.setflags(write=False)
+    return x, y
+
+
+def _check_table_values(speed_rpm, values, label: str) -> tuple[np.ndarray, np.ndarray]:
     x = np.asarray(speed_rpm, float)
     y = np.asarray(values, float)
     if x.ndim != 1 or x.shape != y.shape or x.size < 1:
@@ -153,8 +175,33 @@ register_form("torque_table", torque_table_power_w, required=("speed_rpm", "torq
 register_form("constant_power", constant_power_w, required=("power_w",))
 register_form("speed_power_law", speed_power_law_w, required=("p0_w", "n0_rpm", "k"),
               check=_check_law)
+def cycle_channel_stepper(channels, *, channel, speed_rpm=None, power_w=None
+                          ) -> Callable[[int, float], float]:
+    """:func:`cycle_channel_power_w` at step i and engine speed n on floats (every identified
+    bus has this effect, and the per-step loop calls it ~10⁴ times a drive)."""
+    measured = None if channels is None else channels.get(channel)
+    table = (_table_of(speed_rpm, power_w, "power_w")
+             if speed_rpm is not None and power_w is not None else None)
+    if measured is None and table is None:
+        raise BusmapError(f"the cycle has no channel {channel!r} and the effect gives no "
+                          "fallback table (speed_rpm, power_w)")
+
+    def step(i: int, n: float) -> float:
+        if not n > ENGINE_RUNNING_RPM:
+            return 0.0
+        value = float(measured[i]) if measured is not None else math.nan
+        if math.isfinite(value):
+            return value
+        if table is None:
+            raise BusmapError(f"channel {channel!r} has 1 sample(s) not available and the "
+                              "effect gives no fallback table (speed_rpm, power_w)")
+        return float(np.interp(n, *table))
+    return step
+
+
 register_form("cycle_channel", cycle_channel_power_w, required=("channel",),
-              optional=("speed_rpm", "power_w"), check=_check_table(("speed_rpm", "power_w")))
+              optional=("speed_rpm", "power_w"), check=_check_table(("speed_rpm", "power_w")),
+              stepper=cycle_channel_stepper)
 
 
 # ---- forms the gap workflow fits (identification/gap_effects.py) ---------------------------
@@ -169,19 +216,21 @@ def _channel(channels, name: str, like: np.ndarray) -> np.ndarray:
 
 
 def fan_cubic_power_w(engine_speed_rpm, channels=None, *, power_w, n0_rpm, engage_channel=None,
-                      on_above=0.5, speed_channel=None, default_engaged_share=None
-                      ) -> np.ndarray:
+                      on_above=0.5, speed_channel=None, default_engaged_share=None,
+                      default_speed_ratio=None) -> np.ndarray:
     """A cooling fan by the fan affinity law P = P0 (n / n0)³ (Bleier, *Fan Handbook*, 1998),
     n the engine speed (a fan driven at a fixed ratio) or the measured fan speed
-    (``speed_channel``, e.g. FD SPN 1639 ``fan_speed_rpm``), engaged where the channel
-    ``engage_channel`` is at or above ``on_above`` (FD SPN 1638 ``fan_drive_state`` ≥ 1, or the
-    coolant temperature ET1 SPN 110 above a switch point); always engaged without one. On a
-    cycle without those channels (a SORT cycle), ``default_engaged_share`` × the engine-speed
-    power (the share it was engaged on the drive it was fitted to). W."""
+    (``speed_channel``, e.g. FD SPN 1639 ``fan_speed_rpm``; then ``n0_rpm`` is a fan speed),
+    engaged where the channel ``engage_channel`` is at or above ``on_above`` (FD SPN 977
+    ``fan_drive_state`` ≥ 1, or the coolant temperature ET1 SPN 110 above a switch point);
+    always engaged without one. On a cycle without those channels (a SORT cycle),
+    ``default_engaged_share`` × P0 (r n / n0)³ with r = ``default_speed_ratio`` (fan / engine
+    speed while engaged, on the drive it was fitted to; 1 without it). W."""
     n = np.asarray(engine_speed_rpm, float)
     have = lambda c: c is None or (channels is not None and c in channels)  # noqa: E731
     if default_engaged_share is not None and not (have(engage_channel) and have(speed_channel)):
-        power = float(power_w) * (np.maximum(n, 0.0) / float(n0_rpm)) ** 3
+        ratio = 1.0 if default_speed_ratio is None else float(default_speed_ratio)
+        power = float(power_w) * (ratio * np.maximum(n, 0.0) / float(n0_rpm)) ** 3
         return np.where(_running(n), float(default_engaged_share) * power, 0.0)
     speed = n if speed_channel is None else np.nan_to_num(_channel(channels, speed_channel, n))
     on = np.ones(n.shape, bool) if engage_channel is None else \
@@ -433,7 +482,8 @@ def _check_segments(p: dict) -> None:
 
 
 register_form("fan_cubic", fan_cubic_power_w, required=("power_w", "n0_rpm"),
-              optional=("engage_channel", "on_above", "speed_channel", "default_engaged_share"),
+              optional=("engage_channel", "on_above", "speed_channel", "default_engaged_share",
+                        "default_speed_ratio"),
               check=_check_law)
 register_form("aircon_cycling", aircon_cycling_power_w,
               required=("power_w", "full_power_rpm", "duty_ambient_degc", "duty"),
@@ -511,10 +561,11 @@ class Effect:
             chans = {k: np.asarray(v, float) for k, v in form.prepare(chans, **params).items()}
         # Fail now (before a long run) if the form cannot be evaluated on this cycle.
         form.power_w(np.full(1, 1000.0), {k: v[:1] for k, v in chans.items()}, **params)
+        if form.stepper is not None:
+            return form.stepper(chans, **params)
 
         def step(i: int, n: float) -> float:
-            here = {k: v[i:i + 1] for k, v in chans.items()}
-            return float(form.power_w(np.full(1, n), here, **params)[0])
+            return float(form.power_w(np.full(1, n), _Row(chans, i), **params)[0])
         return step
 
     def to_dict(self) -> dict:
@@ -527,6 +578,25 @@ class Effect:
 
 
 EFFECT_KEYS = ("name", "form", "parameters", "uncertainty", "source", "known_to_engine")
+
+
+class _Row(Mapping):
+    """The channels at one step ``i`` (arrays of length 1), sliced only when a form reads
+    one: a per-step loop over a cycle of many channels slices the one or two it needs."""
+
+    __slots__ = ("_channels", "_i")
+
+    def __init__(self, channels: dict, i: int) -> None:
+        self._channels, self._i = channels, i
+
+    def __getitem__(self, key):
+        return self._channels[key][self._i:self._i + 1]
+
+    def __iter__(self):
+        return iter(self._channels)
+
+    def __len__(self) -> int:
+        return len(self._channels)
 
 
 def effects_from_toml(entries, path=None, reserved: tuple[str, ...] = ()) -> tuple[Effect, ...]:

@@ -24,8 +24,14 @@ the start, EC1 every 5 s as a BAM (J1939-21 §5.10.3), traffic busmap's DBC does
 
 What differs from bus to bus comes from the bus file's ``[synth]`` table over pipeline.toml's
 ``[synth]`` (:func:`bus_config`): source addresses, message periods (``periods_s``), axle
-load shares, EC1's reference torque. ``omit`` (``busmap synth --omit``) leaves whole
-messages out, or single signals (sent as "not available"); all of it is in truth.json.
+load shares, EC1's reference torque and the basis of its torque-curve points (``ec1_basis``,
+:func:`ec1_values`; ``ec1_override`` sends chosen EC1 fields as given, impossible ones too).
+The sensors and conventions of :data:`SENSOR_SYNTH_KEYS` too: SPN 4154 sent or not, the
+LFE lag, averaging and step, the GPS error, per-signal noise, a VDS pitch that also reads
+a/g (an accelerometer's, :func:`pitch_reading_deg`), and what the ECUs never send (``omit``,
+e.g. SPN 2978). ``omit`` (``busmap synth --omit``) leaves whole messages out, or single
+signals (sent as "not available"); all of it is in truth.json. :mod:`simulation.random_bus`
+draws all of these for a random truth bus.
 """
 from __future__ import annotations
 
@@ -76,10 +82,39 @@ FIRST_FRAME_S = 0.3
 FAN_OFF, FAN_ON_COOLING = 0, 1
 #: A shift counts as "in process" (SPN 574) this long after the gear changed, s.
 SHIFT_DURATION_S = 0.6
+#: The bus file's ``[synth]`` numbers (≥ 0) over pipeline.toml's of the same name: the LFE
+#: fuel-rate lag, averaging window and the ECU's own step (``fuel_rate_step_l_per_h``, 0:
+#: none), the GPS error, and ``pitch_accel_factor`` (VDS pitch = grade angle + this × a/g:
+#: an accelerometer's pitch, :func:`pitch_reading_deg`).
+SENSOR_NUMBERS = ("fuel_lag_s", "fuel_average_s", "fuel_rate_step_l_per_h", "gps_sigma_m",
+                  "gps_correlation_s", "gps_white_m", "gps_altitude_factor",
+                  "gps_speed_sigma_km_per_h", "pitch_accel_factor")
+#: Sensors and ECU conventions a bus file's ``[synth]`` may set: :data:`SENSOR_NUMBERS`,
+#: ``high_resolution_torque`` (EEC1 SPN 4154 sent), ``omit`` (messages or MESSAGE.signal
+#: its ECUs never send, e.g. EEC3 SPN 2978 ``EEC3.est_parasitic_loss_pct``: joined to
+#: ``busmap synth --omit``) and ``sensor_noise`` {MESSAGE.signal: σ} over
+#: ``[synth.sensor_noise]``.
+SENSOR_SYNTH_KEYS = (*SENSOR_NUMBERS, "high_resolution_torque", "omit", "sensor_noise")
 #: What a bus file's ``[synth]`` table may set (over pipeline.toml ``[synth]``):
 #: the source addresses, ``periods_s`` {message: s}, ``axle_load_shares`` (one per axle,
-#: front to back) and ``reference_torque_nm`` (EC1 SPN 544; default the full-load maximum).
-BUS_SYNTH_KEYS = (*NAME_FUNCTIONS, "periods_s", "axle_load_shares", "reference_torque_nm")
+#: front to back), ``reference_torque_nm`` (EC1 SPN 544; default the full-load maximum),
+#: ``ec1_basis`` (:data:`EC1_BASES`: what EC1's percent-torque points count, default
+#: "brake") and ``ec1_override`` {EC1 field: value} (:func:`ec1_values`: sent as given, to
+#: put an impossible EC1 on the bus for tests).
+#: Besides, the sensors and ECU conventions of :data:`SENSOR_SYNTH_KEYS`.
+BUS_SYNTH_KEYS = (*NAME_FUNCTIONS, "periods_s", "axle_load_shares", "reference_torque_nm",
+                  "ec1_basis", "ec1_override", *SENSOR_SYNTH_KEYS)
+#: EC1 torque-curve bases (:func:`ec1_values`): "brake", the bare engine's full load (what
+#: many ECUs send, and busmap's buses by default); "indicated", full load + friction, as
+#: J1939-71 defines EC1 ("the speed dependent available indicated torque", like SPN 513).
+EC1_BASES = ("brake", "indicated")
+#: The EC1 fields :func:`ec1_values` fills (DBC signal names of PGN 65251), which
+#: ``ec1_override`` may set.
+EC1_FIELDS = ("idle_speed_rpm", "idle_torque_pct", "point2_speed_rpm", "point2_torque_pct",
+              "point3_speed_rpm", "point3_torque_pct", "point4_speed_rpm", "point4_torque_pct",
+              "point5_speed_rpm", "point5_torque_pct", "point6_speed_rpm",
+              "endspeed_governor_gain", "reference_engine_torque_nm",
+              "engine_moment_of_inertia_kgm2", "default_torque_limit_nm")
 
 
 def bus_synth_overrides(table: dict, path=None) -> dict:
@@ -113,15 +148,62 @@ def bus_synth_overrides(table: dict, path=None) -> dict:
     ref = table.get("reference_torque_nm")
     if ref is not None and not (isinstance(ref, (int, float)) and ref > 0):
         raise InputError(f"[synth] reference_torque_nm = {ref!r}: must be > 0 N m", path=path)
+    basis = table.get("ec1_basis")
+    if basis is not None and basis not in EC1_BASES:
+        raise InputError(f"[synth] ec1_basis = {basis!r}: one of {', '.join(EC1_BASES)}",
+                         path=path)
+    over = table.get("ec1_override", {})
+    if not isinstance(over, dict):
+        raise InputError("[synth] ec1_override must be a table {EC1 field = value}", path=path)
+    for key, value in over.items():
+        if key not in EC1_FIELDS:
+            raise InputError(f"[synth.ec1_override] unknown EC1 field {key!r}; known: "
+                             f"{', '.join(EC1_FIELDS)}", path=path)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(f"[synth.ec1_override] {key} = {value!r}: must be a number",
+                             path=path)
+    _check_sensor_overrides(table, path)
     return dict(table)
+
+
+def _check_sensor_overrides(table: dict, path=None) -> None:
+    """:data:`SENSOR_SYNTH_KEYS` of a bus file's ``[synth]``, checked (InputError)."""
+    from acquisition.errors import BusmapError, InputError
+
+    for key in SENSOR_NUMBERS:
+        value = table.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                  or value < 0):
+            raise InputError(f"[synth] {key} = {value!r}: must be a number >= 0", path=path)
+    hires = table.get("high_resolution_torque")
+    if hires is not None and not isinstance(hires, bool):
+        raise InputError(f"[synth] high_resolution_torque = {hires!r}: true or false", path=path)
+    noise = table.get("sensor_noise", {})
+    if not isinstance(noise, dict) or any(
+            isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0 for v in noise.values()):
+        raise InputError("[synth] sensor_noise must be a table {\"MESSAGE.signal\" = sigma >= 0}",
+                         path=path)
+    omit = table.get("omit", [])
+    if not isinstance(omit, list):
+        raise InputError(f"[synth] omit = {omit!r}: a list of messages or MESSAGE.signal",
+                         path=path)
+    try:
+        parse_omit(omit)
+        if any("." not in key for key in noise):
+            raise BusmapError("[synth.sensor_noise] keys are MESSAGE.signal")
+        parse_omit(list(noise))
+    except BusmapError as exc:
+        raise InputError(str(exc).replace("--omit: ", "[synth] "), path=path) from None
 
 
 def bus_config(cfg: dict, bus) -> dict:
     """pipeline.toml's ``[synth]`` (``cfg``) with the bus file's ``[synth]`` over it (the
-    ``periods_s`` table merged message by message)."""
+    ``periods_s`` table merged message by message, ``sensor_noise`` into ``noise_sigma``
+    signal by signal)."""
     over = dict(getattr(bus, "synth", {}) or {})
     merged = {**cfg, **over}
     merged["periods_s"] = {**cfg["periods_s"], **over.get("periods_s", {})}
+    merged["noise_sigma"] = {**cfg.get("noise_sigma", {}), **over.get("sensor_noise", {})}
     return merged
 
 
@@ -271,13 +353,28 @@ def reference_torque_nm(bus) -> float:
     return float(round(float(np.max(bus.engine.full_load.full_load_torque_nm))))
 
 
+def ec1_basis(bus) -> str:
+    """What EC1's percent-torque points count (:data:`EC1_BASES`): the bus file's
+    ``[synth] ec1_basis``, else "brake"."""
+    return str((getattr(bus, "synth", {}) or {}).get("ec1_basis", "brake"))
+
+
 def ec1_values(bus) -> dict[str, float]:
     """EC1 (J1939-71 PGN 65251) from the engine's full-load curve, physical units.
 
-    Point 1 is low idle, point 2 high idle (the governor's cut-off, 0 %), points 3–5 the
+    Point 1 is low idle, point 2 high idle (the governor's cut-off), points 3–5 the
     start and end of the torque plateau and the rated (maximum power) speed, point 6 the
     speed where the endspeed governor takes over (rated), its gain the droop's slope in
     %/rpm. Fields the truth has no value for stay "not available".
+
+    The percent torques (SPN 539–543, % of SPN 544) follow the bus file's ``[synth]
+    ec1_basis`` (:func:`ec1_basis`): "brake" (default), the bare engine's full-load torque
+    T_fl(n), 0 % at high idle; "indicated", as J1939-71 defines EC1 and SPN 513,
+    T_fl(n) + T_f(n) with T_f = −(the truth's motoring curve), the bare engine's friction
+    as SPN 514 − SPN 2978 counts it (:func:`message_values` EEC3: SPN 514 = T_f + the
+    auxiliaries the controller knows of, SPN 2978 those auxiliaries alone), so that at high
+    idle the point is T_f there, not 0. ``[synth] ec1_override`` {field: value} then
+    replaces fields as given (e.g. ``point3_torque_pct = -10``: an impossible EC1).
     """
     fl = bus.engine.full_load
     n, t = fl.speed_rpm, fl.full_load_torque_nm
@@ -286,18 +383,25 @@ def ec1_values(bus) -> dict[str, float]:
     power = t * n
     rated = float(n[np.flatnonzero(power >= 0.999 * power.max())[-1]])  # end of the power plateau
     cutoff = float(n[np.flatnonzero(t > 0)[-1] + 1]) if t[-1] <= 0 else float(n[-1])
+    indicated = ec1_basis(bus) == "indicated"
+    if indicated:
+        t = t - fl.motoring_torque_nm  # + friction (the motoring torque is negative)
     pct = lambda speed: float(np.interp(speed, n, t)) / ref * 100.0  # noqa: E731
-    gain = pct(rated) / max(cutoff - rated, 1.0)
+    high_idle_pct = pct(cutoff) if indicated else 0.0
+    gain = (pct(rated) - high_idle_pct) / max(cutoff - rated, 1.0)
     idle = bus.engine.idle_speed_rpm
-    return {"idle_speed_rpm": idle, "idle_torque_pct": pct(idle),
-            "point2_speed_rpm": cutoff, "point2_torque_pct": 0.0,
-            "point3_speed_rpm": float(n[plateau[0]]), "point3_torque_pct": pct(n[plateau[0]]),
-            "point4_speed_rpm": float(n[plateau[-1]]), "point4_torque_pct": pct(n[plateau[-1]]),
-            "point5_speed_rpm": rated, "point5_torque_pct": pct(rated),
-            "point6_speed_rpm": rated, "endspeed_governor_gain": gain,
-            "reference_engine_torque_nm": ref,
-            "engine_moment_of_inertia_kgm2": bus.engine.inertia_kg_m2,
-            "default_torque_limit_nm": ref}
+    values = {"idle_speed_rpm": idle, "idle_torque_pct": pct(idle),
+              "point2_speed_rpm": cutoff, "point2_torque_pct": high_idle_pct,
+              "point3_speed_rpm": float(n[plateau[0]]), "point3_torque_pct": pct(n[plateau[0]]),
+              "point4_speed_rpm": float(n[plateau[-1]]), "point4_torque_pct": pct(n[plateau[-1]]),
+              "point5_speed_rpm": rated, "point5_torque_pct": pct(rated),
+              "point6_speed_rpm": rated, "endspeed_governor_gain": gain,
+              "reference_engine_torque_nm": ref,
+              "engine_moment_of_inertia_kgm2": bus.engine.inertia_kg_m2,
+              "default_torque_limit_nm": ref}
+    over = (getattr(bus, "synth", {}) or {}).get("ec1_override") or {}
+    values.update({k: float(v) for k, v in over.items()})
+    return values
 
 
 # ---- signal dynamics and noise -------------------------------------------------------------
@@ -451,14 +555,19 @@ def gps_track(t: np.ndarray, s: _Sampler, route: Route, cfg: dict, rng, noise: b
     """What the GPS receiver reports at times ``t`` (5 Hz): position with a correlated
     horizontal error (Gauss–Markov, ``gps_sigma_m``/``gps_correlation_s``) plus white noise,
     altitude with ``gps_altitude_factor`` × that error, speed with white noise, heading held
-    while the bus stands (a GPS has no heading without motion). Also the true values."""
+    while the bus stands (a GPS has no heading without motion), pitch as the VDS sensor
+    reads it (``pitch_accel_factor``: :func:`pitch_reading_deg`, also without noise). Also
+    the true values."""
     where = route.at_distance(s.lin("distance_m", t))
     v = s.lin("speed_m_per_s", t)
     true = {"latitude_deg": where["latitude_deg"], "longitude_deg": where["longitude_deg"],
             "heading_deg": where["heading_deg"], "altitude_m": where["altitude_m"],
             "speed_km_per_h": v * 3.6, "pitch_deg": np.degrees(np.arctan(where["grade"]))}
+    pitch = pitch_reading_deg(true["pitch_deg"], s.lin("acceleration_m_per_s2", t),
+                              cfg["pitch_accel_factor"]) if cfg.get("pitch_accel_factor") else \
+        true["pitch_deg"]
     if not noise:
-        return {"true": true, **true}
+        return {"true": true, **true, "pitch_deg": pitch}
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.2
     n = len(t)
     err = [gauss_markov(n, dt, cfg["gps_sigma_m"], cfg["gps_correlation_s"], rng)
@@ -470,7 +579,16 @@ def gps_track(t: np.ndarray, s: _Sampler, route: Route, cfg: dict, rng, noise: b
     speed = np.maximum(v * 3.6 + rng.normal(0.0, cfg["gps_speed_sigma_km_per_h"], n), 0.0)
     return {"true": true, "latitude_deg": lat, "longitude_deg": lon, "heading_deg": heading,
             "altitude_m": where["altitude_m"] + cfg["gps_altitude_factor"] * err[2],
-            "speed_km_per_h": speed, "pitch_deg": true["pitch_deg"]}
+            "speed_km_per_h": speed, "pitch_deg": pitch}
+
+
+def pitch_reading_deg(pitch_deg, acceleration_m_per_s2, factor: float) -> np.ndarray:
+    """What a pitch sensor built on an accelerometer reads, degrees: the accelerometer
+    measures the specific force g sin θ + a along the bus, so its inclination reads
+    asin(sin θ + k·a/g) ≈ θ + k·a/g (rad), k = ``factor`` (1 a bare inclinometer, less when
+    partly gyro-compensated, 0 a GNSS/gyro pitch that does not see the acceleration)."""
+    s = np.sin(np.radians(pitch_deg)) + factor * np.asarray(acceleration_m_per_s2) / 9.80665
+    return np.degrees(np.arcsin(np.clip(s, -1.0, 1.0)))
 
 
 # ---- faults and noise ----------------------------------------------------------------------
@@ -570,6 +688,9 @@ def synthesize(sim, bus, route: Route, cfg: dict, *, seed: int, noise: bool = Tr
         if name in ("VP", "VDS"):  # the truth is the fix without the receiver's error
             truth = _clean(message_values(name, t, s, bus, route, {**ctx, "gps": ctx["gps"]["true"]}))
         values = _add_noise(values, name, noise_cfg, rng)
+        if name == "LFE" and cfg.get("fuel_rate_step_l_per_h"):  # the ECU's own step
+            step = float(cfg["fuel_rate_step_l_per_h"])
+            values["fuel_rate_l_per_h"] = np.round(np.asarray(values["fuel_rate_l_per_h"]) / step) * step
         values = _inject_faults(values, name, enc[name], len(t), cfg, rng, out.faults)
         if name == "EEC1" and cfg["high_resolution_torque"]:
             values = split_high_resolution_torque(values)
@@ -838,11 +959,14 @@ def _plain(obj):
 
 
 def portable_path(file, out_dir: Path) -> str:
-    """A path for truth.json that holds no machine path: relative to ``out_dir`` when both
-    lie in busmap's repository (``../../simulation/buses/city12.toml``), else the file name."""
+    """A path for truth.json that holds no machine path: relative to ``out_dir`` when the
+    file lies in it, or when both lie in busmap's repository
+    (``../../simulation/buses/city12.toml``); else the file name."""
     import os
 
     file, out = Path(file).resolve(), Path(out_dir).resolve()
+    if file.is_relative_to(out):  # written with the recording (busmap synth --random-bus)
+        return file.relative_to(out).as_posix()
     if file.is_relative_to(REPO) and out.is_relative_to(REPO):
         return Path(os.path.relpath(file, out)).as_posix()
     return file.name
@@ -891,6 +1015,8 @@ def build_truth(*, bus, route: Route, sim, summary, synthesis: Synthesis, cfg: d
                    "inertia_kg_m2": bus.engine.inertia_kg_m2,
                    "ambient_exponents": bus.engine.ambient_exponents,
                    "ec1": synthesis.ec1["values"], "ec1_payload_hex": synthesis.ec1["payload_hex"],
+                   "ec1_basis": ec1_basis(bus),
+                   "ec1_override": dict(bus.synth.get("ec1_override") or {}),
                    "known_auxiliaries": sorted(known),
                    "known_argument": known_arg,
                    "lhv_j_per_g": bus.lhv_j_per_g,
@@ -927,6 +1053,9 @@ def build_truth(*, bus, route: Route, sim, summary, synthesis: Synthesis, cfg: d
                      "jitter_s": cfg["jitter_s"], "fuel_lag_s": cfg["fuel_lag_s"],
                      "fuel_average_s": cfg["fuel_average_s"],
                      "fuel_signal_delay_s": delay,
+                     "fuel_rate_step_l_per_h": cfg.get("fuel_rate_step_l_per_h", 0.0),
+                     "pitch_accel_factor": cfg.get("pitch_accel_factor", 0.0),
+                     "high_resolution_torque": cfg["high_resolution_torque"],
                      "omitted": {"messages": sorted(x for x in cfg.get("omit", ()) if "." not in x),
                                  "signals": sorted(x for x in cfg.get("omit", ()) if "." in x)},
                      "gps": {k: cfg[k] for k in ("gps_sigma_m", "gps_correlation_s", "gps_white_m",
@@ -987,7 +1116,8 @@ def synth_config(settings) -> dict:
 def generate(out_dir: Path, *, bus, cfg: dict, cycle_arg: str, minutes, seed: int,
              effects: set[str] | None, simulate_fn, noise: bool | None = None,
              write_log: bool | None = None, effect_runs: bool = True, log=print,
-             omit=None, known: str | set[str] | None = None) -> dict:
+             omit=None, known: str | set[str] | None = None,
+             extra_truth: dict | None = None) -> dict:
     """Drive the bus, put it on the bus, write everything into ``out_dir``; returns the truth.
 
     ``simulate_fn(bus, cycle, mode=, effects=, seed=) -> (table, summary)`` is
@@ -996,7 +1126,8 @@ def generate(out_dir: Path, *, bus, cfg: dict, cycle_arg: str, minutes, seed: in
     ``[synth]`` goes over it (:func:`bus_config`). ``omit``: messages and ``MESSAGE.signal``s
     left out (:func:`parse_omit`); ``known``: what the engine controller knows of
     (:meth:`~simulation.bus.BusParameters.with_known`: ``"all"``, ``"none"``, names; None:
-    the bus file's).
+    the bus file's); the bus file's ``[synth] omit`` (what its ECUs never send) is added.
+    ``extra_truth``: more top-level entries of truth.json (``random_bus``: the whole draw).
     """
     import json
     import time
@@ -1005,7 +1136,8 @@ def generate(out_dir: Path, *, bus, cfg: dict, cycle_arg: str, minutes, seed: in
     from simulation.maps import write_vfld, write_vmap, write_vtcc
 
     t0 = time.perf_counter()
-    cfg = {**bus_config(cfg, bus), "omit": sorted(parse_omit(omit))}
+    cfg = {**bus_config(cfg, bus),
+           "omit": sorted(parse_omit(omit) | parse_omit((bus.synth or {}).get("omit")))}
     known_arg = None if known is None else (known if isinstance(known, str)
                                             else ",".join(sorted(known)))
     if known is not None:
@@ -1061,6 +1193,7 @@ def generate(out_dir: Path, *, bus, cfg: dict, cycle_arg: str, minutes, seed: in
                                "segment_start_s": passengers["segment_start_s"],
                                "segment_count": passengers["segment_count"],
                                "mean_mass_kg": float(np.mean(passengers["mass_kg"]))}
+    truth.update(_plain(extra_truth or {}))
     (out_dir / "truth.json").write_text(json.dumps(truth, indent=1) + "\n")
     log(f"{len(synthesis.frames):,} frames, {truth['totals']['fuel_l']:.2f} l over "
         f"{truth['totals']['distance_m'] / 1000:.2f} km -> {out_dir} "

@@ -2,7 +2,9 @@
 
 DIR gets recording.mcap (and recording.log, candump -L), truth.json, the truth maps
 (truth.vmap, truth.vfld, truth.vtcc), truth_trace.parquet (the simulated drive with its
-true position, altitude and grade) and the SRTM elevation tile under the route.
+true position, altitude and grade) and the SRTM elevation tile under the route; with
+``--random-bus SEED`` also DIR/bus/ (the drawn bus file and its maps,
+:mod:`simulation.random_bus`).
 """
 from __future__ import annotations
 
@@ -31,6 +33,12 @@ def synth_command(sub) -> None:
                         "file's own; default [synth] effects")
     p.add_argument("--seed", type=int, default=None, help="random seed (default [synth] seed)")
     p.add_argument("--bus", type=Path, default=None, help="bus TOML (default [synth] bus)")
+    p.add_argument("--random-bus", type=int, default=None, metavar="SEED",
+                   help="drive a random truth bus instead: drawn from pipeline.toml "
+                        "[synth.random_bus] (10.5-18.75 m diesel city buses, its ECUs' "
+                        "conventions and sensors), written to DIR/bus/ (bus.toml and its "
+                        "VECTO maps), the whole draw in truth.json; the same SEED gives the "
+                        "same bus (--seed still sets the drive); vehicle id random-bus-SEED")
     p.add_argument("--no-noise", action="store_true",
                    help="a clean bus: no sensor or GPS noise (faults and jitter stay)")
     p.add_argument("--no-log", action="store_true", help="write no candump -L copy")
@@ -107,7 +115,8 @@ def run(args) -> int:
         minutes = cfg["minutes"]
     if minutes is not None and minutes <= 0:
         raise BusmapError(f"--minutes must be positive, not {minutes:g}")
-    bus_path = args.bus or settings.resolve(cfg["bus"])
+    bus_path, extra = random_bus(args, settings, cfg) if args.random_bus is not None else (
+        args.bus or settings.resolve(cfg["bus"]), None)
     bus = load_bus(bus_path)
     effects = parse_effects(args.effects if args.effects is not None else cfg["effects"],
                             EFFECTS | bus.effect_names)
@@ -118,5 +127,20 @@ def run(args) -> int:
              known=known,
              seed=cfg["seed"] if args.seed is None else args.seed, effects=effects,
              simulate_fn=simulate, noise=False if args.no_noise else None,
-             write_log=False if args.no_log else None)
+             write_log=False if args.no_log else None, extra_truth=extra)
     return 0
+
+
+def random_bus(args, settings, cfg) -> tuple[Path, dict]:
+    """``--random-bus SEED``: draw the bus, write it to DIR/bus/, print it; returns the bus
+    file and truth.json's ``random_bus`` entry (the whole draw)."""
+    from simulation.random_bus import draw_bus, summary, write_bus
+
+    if args.bus is not None:
+        raise BusmapError("give --bus or --random-bus, not both")
+    drawn = draw_bus(args.random_bus, settings)
+    path = write_bus(drawn, Path(args.output) / "bus")
+    if args.vehicle is None:
+        cfg["vehicle"] = f"random-bus-{drawn['seed']}"
+    print(summary(drawn))
+    return path, {"random_bus": drawn}

@@ -282,3 +282,21 @@ def test_the_bus_model_reproduces_the_recorded_fuel(hides_nothing, tmp_path):
         summary = json.loads(result.with_suffix(".summary.json").read_text())
         assert summary["fuel_l"] == pytest.approx(truth_l, rel=0.03), mode
         assert summary["aux_work_by_name_j"]["engine_reported_auxiliaries"] > 0
+
+
+def test_cycle_channel_stepper_equals_the_array_form():
+    """The per-step float path of cycle_channel gives what the array form gives, sample by
+    sample: measured, not available (fallback table), engine standing."""
+    from simulation.effects import Effect
+
+    n = np.array([0.0, 500.0, 900.0, 1300.0, 1800.0, 2600.0])
+    chan = np.array([100.0, np.nan, 2500.0, np.nan, np.inf, 4000.0])
+    effect = Effect("aux", "cycle_channel", {"channel": "p", "speed_rpm": [600.0, 2000.0],
+                                             "power_w": [1000.0, 3000.0]})
+    step = effect.stepper({"p": chan})
+    np.testing.assert_allclose([step(i, x) for i, x in enumerate(n)],
+                               effect.power_w(n, {"p": chan}), rtol=0, atol=1e-9)
+    bare = Effect("aux", "cycle_channel", {"channel": "p"}).stepper({"p": chan})
+    assert bare(0, 900.0) == 100.0
+    with pytest.raises(BusmapError, match="not available"):
+        bare(1, 900.0)

@@ -231,7 +231,7 @@ def test_lookup_mat(run_folder):
 
 
 def test_bus_toml_loads_and_every_value_has_provenance(run_folder, settings):
-    from simulation.bus import load_bus
+    from simulation.bus import default_bus, load_bus
 
     out, _ = run_folder
     bus = load_bus(out / "bus.toml")
@@ -255,7 +255,11 @@ def test_bus_toml_loads_and_every_value_has_provenance(run_folder, settings):
             assert first in assumed, (name, first)
     assert bus.road.mass_kg == 15000.0 and "identified" in provenance["vehicle.mass_kg"]
     assert bus.gearbox.ratios == (3.36, 1.91, 1.42, 1.0, 0.72, 0.62)
-    assert bus.gearbox.axle_ratio == pytest.approx(6.2, rel=1e-6)
+    # only r / i_axle is seen on the bus (CCVS SPN 84 against ETC1 SPN 191); the axle ratio
+    # follows from it with the assumed tyre, so r / i is what must come out exact
+    assert bus.wheel_radius_m / bus.gearbox.axle_ratio == pytest.approx(
+        default_bus().wheel_radius_m / 6.2, rel=1e-6)
+    assert provenance["gearbox.axle_ratio"].startswith("identified")
     assert bus.engine.idle_speed_rpm == 600.0  # EC1's idle point wins over the observed 601
     assert bus.ambient.temperature_degc == pytest.approx(21.5)
     assert bus.ambient.pressure_kpa == pytest.approx(99.0)
@@ -271,8 +275,11 @@ def test_bus_toml_loads_and_every_value_has_provenance(run_folder, settings):
 
 
 def test_identified_bus_drives_like_the_truth(run_folder):
-    """The bus file built from the truth maps burns what the truth bus burns on SORT 1
-    (same maps, same driveline; auxiliaries off on both): within 2 %."""
+    """The engine, converter, gears and shift schedule the maps stage wrote from the truth
+    maps burn what the truth bus burns on SORT 1, within 2 %. The road load, tyre and
+    efficiencies in this bus.toml are [identification.assumed] (no roadload stage ran) and
+    differ from the truth on purpose, so they are taken from the truth on both sides:
+    this test is about the maps, not the assumptions."""
     import dataclasses
 
     from simulation.bus import default_bus, load_bus
@@ -281,12 +288,13 @@ def test_identified_bus_drives_like_the_truth(run_folder):
 
     out, _ = run_folder
     ours = load_bus(out / "bus.toml")
-    ours = ours.replace(effects=())
     truth = default_bus().with_mass(ours.road.mass_kg)
     truth = truth.replace(auxiliaries=dataclasses.replace(truth.auxiliaries, enabled=frozenset()),
                           effects=())
+    mixed = truth.replace(engine=ours.engine, converter=ours.converter, shift=ours.shift,
+                          gearbox=dataclasses.replace(truth.gearbox, ratios=ours.gearbox.ratios))
     cycle = sort_cycle(1, 0.1)
-    _, a = simulate(ours, cycle, effects=set())
+    _, a = simulate(mixed, cycle, effects=set())
     _, b = simulate(truth, cycle, effects=set())
     assert a.fuel_g == pytest.approx(b.fuel_g, rel=0.02)
 

@@ -133,10 +133,17 @@ def test_road_load_force_within_5_percent(runs, label):
     # route, they are about ±10 % wide: the drive tells the force there less well)
     for r in rows:
         assert r["ci_n"][0] <= truth_force_n(truth, r["speed_km_per_h"] / 3.6) <= r["ci_n"][1], r
-    # ... and the fit moved: the assumption (f 0.008, k = w = 0) is further off somewhere
+    # ... the values moved off the assumption, and the bus model with them re-burns the
+    # recorded fuel (nothing is hidden: --known all) within issue 18's control goal, 1.5 %.
+    # The estimator is the force structure, not a fuel fit, so the assumed values may land
+    # closer by chance (artic18: +0.06 % assumed, +1.2 % identified); the force test above
+    # is the accuracy claim, this one the validation.
     fit = doc["identified"]["fuel_fit"]
-    assert (fit["f"], fit["k_s_per_m"], fit["w_s2_per_m2"]) != (0.008, 0.0, 0.0)
-    assert abs(fit["fuel_final_diff_g"]) < abs(fit["fuel_final_diff_initial_g"])
+    assumed = tomllib.loads((ROOT / "pipeline.toml").read_text())["identification"]["assumed"]
+    assert all(abs(fit[key] - assumed[name]) > 0.03 * assumed[name] for key, name in
+               (("f", "rolling_resistance_f"), ("k_s_per_m", "k_s_per_m"),
+                ("w_s2_per_m2", "w_s2_per_m2"))), (fit, assumed)
+    assert abs(fit["fuel_final_diff_pct"]) <= 1.5, fit
 
 
 @pytest.mark.parametrize("label", list(BUSES_UNDER_TEST))
