@@ -614,7 +614,28 @@ def implausible(part: dict, cfg: dict) -> dict[str, str]:
     if part["driveline_efficiency_identified"] and not all(
             nlo <= x <= nhi for x in [eta, *gears]):
         out["driveline_efficiency"] = (f"η = {eta:.4f} or a gear's outside [{nlo:g}, {nhi:g}]")
+    negative = negative_crank_load(part, cfg["crank_load_min_nm"])
+    if negative:
+        # An engine-side load absorbs power: below 0 the fit has traded it against the road
+        # terms (collinear on a drive whose engine speed follows the road speed), so none of
+        # the coupled values is told.
+        for key in ("road_load", "rotating_mass_factor", "driveline_efficiency"):
+            out[key] = out.get(key, negative)
     return out
+
+
+def negative_crank_load(part: dict, min_nm: float) -> str | None:
+    """Why the crank load H(n) is impossible (its whole interval below ``min_nm`` at a
+    reported speed), or None."""
+    rows = (part.get("crank_load") or {}).get("at_speed") or []
+    low = [r for r in rows if r.get("ci_nm") and r["ci_nm"][1] < min_nm]
+    if not low:
+        return None
+    worst = min(low, key=lambda r: r["torque_nm"])
+    return (f"the crank load H(n) is negative, {worst['torque_nm']:.0f} N m at "
+            f"{worst['speed_rpm']:.0f} rpm (interval {worst['ci_nm'][0]:.0f} … "
+            f"{worst['ci_nm'][1]:.0f}): an engine-side load absorbs power, so the fit traded "
+            "it against the road terms")
 
 
 def _structure_values(part: dict, bus, est: dict, rejected: dict, cfg: dict

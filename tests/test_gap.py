@@ -197,18 +197,11 @@ AIR = ("the synthetic compressor is only 1.7-2.8 % of the fuel, so the RMSE stop
 #: Measured with issue 18's model (class-mean assumptions, the wheel-and-crank road load as
 #: the baseline when VW states the mass): city12 is no longer the assumption, so its
 #: baseline carries the model's own bias like any unknown bus's.
-CITY12_AIRCON = ("the road-load stage's force balance traded the cycling 8 kW A/C for a "
-                 "negative crank load (-450 N m at 1900 rpm) and f 0.027 (truth 0.008); its own "
-                 "fuel check is +4.9 %, so the baseline starts at +4.62 % (RMSE 1031 g/h) and a "
-                 "hidden load can only make it worse: nothing is added (the road-load "
-                 "corrections that would undo it are rejected as implausible, their force "
-                 "falling with speed). A crank load below 0 is not yet refused by that stage.")
 SHORT_OF_THE_FIGURES = {
     ("city12", "air"): AIR, ("artic18", "air"): AIR,
     ("city12", "fan"): "cooling_fan is named first (5.1 kW at 2000 rpm on FD's speed) but "
                        "overshoots: -2.27 % -> +1.48 % (1.5x), RMSE 552 -> 338 g/h (1.6x); the "
                        "control ends at -0.27 %, so 5x would need the fan within 0.45 %",
-    ("city12", "aircon"): CITY12_AIRCON,
     ("city12", "grade"): "road_grade is named first and the RMSE falls 10x (5845 -> 572 g/h), "
                          "but the baseline's cumulative error is already small (-0.69 %: the "
                          "hilly loop's climbs and descents cancel over the drive); +0.42 % "
@@ -224,7 +217,6 @@ SHORT_OF_THE_FIGURES = {
 }
 #: Where the first step is not the hidden effect, and why (measured as above).
 NOT_NAMED_FIRST = {
-    ("city12", "aircon"): CITY12_AIRCON,
     ("artic18", "air"): "vehicle_mass comes first (held-out 42.1 %, t 3.7) and air_compressor "
                         "second; alone the compressor explains more (48.7 %, t 4.0) but its "
                         "loaded power, 12.09 kW, is 0.7 % over the catalogue's bound of "

@@ -163,10 +163,6 @@ HIDDEN = [n for n in CASES if CASES[n][0] != "control"]
 #: Where the issue's 5x shrink of the cumulative fuel error is not reached, and why
 #: (measured on these cases with the identification of the tree they were written on).
 SHORT_OF_5X = {
-    "air": "the compressor is named first (AIR1) and a plausible road-load correction second, "
-           "but the baseline's error is small (-1.07 %: the compressor's 3.5 % of the fuel "
-           "is offset by the assumed road load) and stops at -0.31 % (3.5x; RMSE 409 -> 274 "
-           "g/h); 5x would need 0.21 %",
     "fan_without_vw": "the fan is named first (jointly with vehicle_mass, -2070 kg for the "
                       "truth's -1390 kg, beside the bus's rotating-mass factor 0.12 for the "
                       "truth's 0.10), then the road-load correction "

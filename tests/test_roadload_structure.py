@@ -425,3 +425,26 @@ def test_rank_when_every_refit_failed():
 
     rank, cond, held = _rank(np.full((50, 3), np.nan), 0.002)
     assert rank == 0 and np.isnan(cond) and len(held) == 3
+
+
+@pytest.mark.parametrize("upper, refused", [(-6.3, True), (-4.0, False), (3.0, False)])
+def test_a_negative_crank_load_refuses_the_coupled_values(upper, refused):
+    """A crank load whose interval lies below [identification.roadload] crank_load_min_nm
+    (-5 N m) at a reported speed is impossible (an engine-side load absorbs power): f, k,
+    w, e and η of that fit are not written, with the reason."""
+    from identification.roadload import implausible
+
+    cfg = {"f_min": 0.0, "f_max": 0.05, "rotating_mass_factor_bounds": [0.0, 0.5],
+           "driveline_efficiency_bounds": [0.8, 1.0], "crank_load_min_nm": -5.0}
+    part = {"f": 0.02, "rotating_mass_factor": 0.08, "driveline_efficiency": 0.94,
+            "driveline_efficiency_identified": True, "driveline_efficiency_per_gear": {},
+            "grade": {"source": "pitch"},
+            "crank_load": {"at_speed": [
+                {"speed_rpm": 700.0, "torque_nm": upper - 10, "ci_nm": [upper - 20, upper]},
+                {"speed_rpm": 1900.0, "torque_nm": 30.0, "ci_nm": [10.0, 50.0]}]}}
+    out = implausible(part, cfg)
+    if refused:
+        assert set(out) == {"road_load", "rotating_mass_factor", "driveline_efficiency"}
+        assert "crank load H(n) is negative" in out["road_load"] and "700 rpm" in out["road_load"]
+    else:
+        assert out == {}
