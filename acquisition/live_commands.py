@@ -99,6 +99,9 @@ def _dbc_hash(settings: Settings, given: str | None) -> str | None:
 
 
 def _run_log(args) -> int:
+    from acquisition.python_can import import_can
+
+    import_can()  # the logger writes MCAP only: python-can without its MF4 stack (fast start)
     from acquisition.logger import BusLogger, LoggerConfig
 
     settings = _settings(args)
@@ -178,6 +181,9 @@ def _run_replay(args) -> int:
     rec = Path(args.recording)
     if not rec.exists():
         raise BusmapError(f"{rec}: no such recording")
+    from acquisition.python_can import import_can
+
+    import_can(mf4=rec.suffix.lower() == ".mf4")
     why = rp.check_virtual(interface, args.channel, args.allow_physical_bus)
     print(f"busmap replay: {rec} -> {why}", file=sys.stderr)
     bus = rp.open_send_bus(interface, args.channel, **dict(args.bus_option))

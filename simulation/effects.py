@@ -204,6 +204,40 @@ register_form("cycle_channel", cycle_channel_power_w, required=("channel",),
               stepper=cycle_channel_stepper)
 
 
+# ---- per-step paths: the simulation's loop asks for one step at a time ---------------------
+def _over_cycle(power_w: Callable[..., np.ndarray], channels: dict, params: dict,
+                engine_speed_rpm: float) -> list[float]:
+    """A form's power over every step of the cycle at one engine speed (W, a list for fast
+    indexing; one value when the cycle gives no channels)."""
+    size = len(next(iter(channels.values()))) if channels else 1
+    return np.asarray(power_w(np.full(size, float(engine_speed_rpm)), channels or None,
+                              **params), float).ravel().tolist()
+
+
+def _scaled_stepper(values: list[float], scale: Callable[[float], float]
+                    ) -> Callable[[int, float], float]:
+    """``f(i, n) = values[i] · scale(n)`` while the engine runs, 0 when it stands."""
+    one = len(values) == 1
+
+    def step(i: int, n: float) -> float:
+        if not n > ENGINE_RUNNING_RPM:
+            return 0.0
+        return values[0 if one else i] * scale(n)
+    return step
+
+
+_N_RUNNING = ENGINE_RUNNING_RPM + 1.0
+
+
+def running_only_stepper(power_w: Callable[..., np.ndarray]):
+    """A stepper for a form whose power depends on the engine speed only through the engine
+    running (road_force, gated_power): the whole cycle is evaluated once, a step indexes it."""
+    def make(channels, **params) -> Callable[[int, float], float]:
+        return _scaled_stepper(_over_cycle(power_w, channels, params, _N_RUNNING),
+                               lambda n: 1.0)
+    return make
+
+
 # ---- forms the gap workflow fits (identification/gap_effects.py) ---------------------------
 G_M_PER_S2 = 9.80665
 
@@ -481,14 +515,46 @@ def _check_segments(p: dict) -> None:
         raise ValueError("grade_distance_m (increasing) and grade_profile need the same length")
 
 
+def fan_cubic_stepper(channels, **params) -> Callable[[int, float], float]:
+    """:func:`fan_cubic_power_w` per step: the engaged share (and the fan speed, when measured)
+    from the cycle once; driven by the engine, the power scales with n³."""
+    speed_channel = params.get("speed_channel")
+    have = lambda c: c is None or c in channels  # noqa: E731
+    default = params.get("default_engaged_share") is not None and not (
+        have(params.get("engage_channel")) and have(speed_channel))
+    if speed_channel is not None and not default:
+        return running_only_stepper(fan_cubic_power_w)(channels, **params)
+    n_ref = max(float(params["n0_rpm"]), _N_RUNNING)
+    return _scaled_stepper(_over_cycle(fan_cubic_power_w, channels, params, n_ref),
+                           lambda n: (max(n, 0.0) / n_ref) ** 3)
+
+
+def aircon_cycling_stepper(channels, **params) -> Callable[[int, float], float]:
+    """:func:`aircon_cycling_power_w` per step: the clutch's engaged share from the cycle once,
+    times the compressor-speed factor min(n / full_power_rpm, 1)."""
+    full = float(params["full_power_rpm"])
+    n_ref = max(full, _N_RUNNING)
+    return _scaled_stepper(_over_cycle(aircon_cycling_power_w, channels, params, n_ref),
+                           lambda n: min(max(n / full, 0.0), 1.0))
+
+
+def air_compressor_stepper(channels, **params) -> Callable[[int, float], float]:
+    """:func:`air_compressor_power_w` per step (on the prepared channels): the loaded share
+    from the cycle once, times n / ref_rpm."""
+    n_ref = max(float(params["ref_rpm"]), _N_RUNNING)
+    return _scaled_stepper(_over_cycle(air_compressor_power_w, channels, params, n_ref),
+                           lambda n: n / n_ref)
+
+
 register_form("fan_cubic", fan_cubic_power_w, required=("power_w", "n0_rpm"),
               optional=("engage_channel", "on_above", "speed_channel", "default_engaged_share",
                         "default_speed_ratio"),
-              check=_check_law)
+              check=_check_law, stepper=fan_cubic_stepper)
 register_form("aircon_cycling", aircon_cycling_power_w,
               required=("power_w", "full_power_rpm", "duty_ambient_degc", "duty"),
               optional=("period_s", "phase_s", "ambient_channel", "time_channel"),
-              check=_check_table(("duty_ambient_degc", "duty")))
+              check=_check_table(("duty_ambient_degc", "duty")),
+              stepper=aircon_cycling_stepper)
 register_form("air_compressor_governor", air_compressor_power_w,
               required=("loaded_power_w", "ref_rpm"),
               optional=("use_bar_per_application", "leak_bar_per_s", "refill_bar_per_rev",
@@ -496,15 +562,16 @@ register_form("air_compressor_governor", air_compressor_power_w,
                         "default_loaded_share", "brake_channel", "speed_channel",
                         "time_channel", "pressure_channel", "pressure_window_s",
                         "min_rise_kpa_per_s"),
-              prepare=_air_prepare)
+              prepare=_air_prepare, stepper=air_compressor_stepper)
 register_form("gated_power", gated_power_w, required=("power_w", "channel"),
-              optional=("low", "high"))
+              optional=("low", "high"), stepper=running_only_stepper(gated_power_w))
 register_form("road_force", road_force_power_w, required=("efficiency",),
               optional=("constant_n", "linear_n_s_per_m", "quadratic_n_s2_per_m2",
                         "inertial_mass_kg", "grade_mass_kg", "grade_channel", "grade_distance_m",
                         "grade_profile", "segment_start_s", "segment_mass_kg", "rolling_f",
                         "rotating_mass_factor", "speed_channel", "acceleration_channel",
-                        "time_channel"), check=_check_segments, prepare=_road_prepare)
+                        "time_channel"), check=_check_segments, prepare=_road_prepare,
+              stepper=running_only_stepper(road_force_power_w))
 
 
 # ---- an effect ------------------------------------------------------------------------------

@@ -300,3 +300,58 @@ def test_cycle_channel_stepper_equals_the_array_form():
     assert bare(0, 900.0) == 100.0
     with pytest.raises(BusmapError, match="not available"):
         bare(1, 900.0)
+
+
+def _cycle(size: int = 400, seed: int = 4) -> dict:
+    rng = np.random.default_rng(seed)
+    v = np.clip(np.cumsum(rng.normal(0, 0.3, size)), 0, 20)
+    return {"time_s": np.arange(size, dtype=float), "vehicle_speed_m_per_s": v,
+            "acceleration_m_per_s2": np.gradient(v), "road_grade": rng.normal(0, 0.03, size),
+            "ambient_temp_degc": np.where(rng.random(size) < 0.05, np.nan, 25.0),
+            "fan_drive_state": (rng.random(size) < 0.3).astype(float),
+            "fan_speed_rpm": rng.uniform(0, 2500, size),
+            "brake_pedal_pct": np.clip(rng.normal(5, 20, size), 0, 100),
+            "engine_speed_rpm": rng.uniform(600, 2200, size)}
+
+
+STEPPED_EFFECTS = {
+    "road_force": {"efficiency": 0.9, "constant_n": 120.0, "linear_n_s_per_m": 8.0,
+                   "quadratic_n_s2_per_m2": 0.4, "inertial_mass_kg": 300.0,
+                   "grade_mass_kg": 500.0, "segment_start_s": [0.0, 150.0],
+                   "segment_mass_kg": [200.0, -100.0], "rolling_f": 0.008,
+                   "rotating_mass_factor": 0.1},
+    "gated_power": {"power_w": 900.0, "channel": "vehicle_speed_m_per_s", "high": 0.5},
+    "aircon_cycling": {"power_w": 6000.0, "full_power_rpm": 1500.0,
+                       "duty_ambient_degc": [15.0, 35.0], "duty": [0.1, 0.9],
+                       "period_s": 60.0, "phase_s": 7.0},
+    "fan_cubic": {"power_w": 8000.0, "n0_rpm": 2000.0, "engage_channel": "fan_drive_state"},
+    "air_compressor_governor": {"loaded_power_w": 4000.0, "ref_rpm": 1800.0,
+                                "unloaded_power_w": 500.0, "band_bar": 0.8,
+                                "use_bar_per_application": 0.3, "leak_bar_per_s": 0.001,
+                                "refill_bar_per_rev": 0.0004},
+}
+
+
+@pytest.mark.parametrize("form", sorted(STEPPED_EFFECTS) + ["fan_cubic/speed", "fan_cubic/sort"])
+def test_per_step_path_equals_the_array_form(form):
+    """Each form's per-step path (the simulation's loop) gives what its array form gives,
+    step by step, at engine speeds from standing to rated."""
+    from simulation.effects import FORMS, Effect
+
+    name, _, variant = form.partition("/")
+    params = dict(STEPPED_EFFECTS[name])
+    channels = _cycle()
+    if variant == "speed":
+        params["speed_channel"] = "fan_speed_rpm"
+    if variant == "sort":  # a cycle without the fan's channels: the fitted default share
+        params.update(default_engaged_share=0.4, default_speed_ratio=1.2)
+        channels = {k: v for k, v in channels.items() if not k.startswith("fan_")}
+    assert FORMS[name].stepper is not None, f"{name} has no per-step path"
+    n = np.random.default_rng(8).uniform(0, 2600, len(channels["time_s"]))
+    n[::17] = 0.0
+    effect = Effect("e", name, params)
+    step = effect.stepper(channels)
+    want = effect.power_w(n, channels)
+    assert np.abs(want).max() > 100.0  # the case exercises the form
+    np.testing.assert_allclose([step(i, x) for i, x in enumerate(n)], want, rtol=1e-12,
+                               atol=1e-9)

@@ -4,7 +4,9 @@ what the recording does not state, on both truth buses (city12, artic18).
 Each case: a truth-bus copy (another ambient, fan or air system; an extra data effect),
 ``busmap synth`` with ``--known`` leaving the hidden effect out of SPN 514/2978 (or ``--omit``
 leaving out VDS pitch / VW), then ``busmap gap REC -o OUT`` (which runs the identification).
-The cases are made once per session, two at a time (subprocesses).
+The cases are made once per session, two at a time (subprocesses). `make test` runs every
+city12 case and artic18's control; artic18's other cases are `make test-long`'s (issue 17:
+each checks the workflow that city12's same case checks in `make test`).
 Tolerances (the issue's): the hidden effect is the first step's, cumulative-fuel error
 shrinks ≥ 5× and fuel-rate RMSE ≥ 2×; the control adds nothing and says "within the noise";
 an effect outside the catalogue (a constant power take-off) adds nothing false.
@@ -119,7 +121,23 @@ def city12(run_cache):
 
 @pytest.fixture(scope="session")
 def artic18(run_cache):
+    """Every artic18 case: `make test-long`'s (issue 17). `make test` builds its control
+    only; the workflow each other case checks is checked on city12's same case there."""
     return _build(run_cache, "artic18", list(CASES))
+
+
+@pytest.fixture(scope="session")
+def artic18_control(run_cache):
+    return make_case(run_cache, "artic18", "control")
+
+
+#: The two truth buses of the tests run on both: artic18's are `make test-long`'s.
+BASES = ["city12", pytest.param("artic18", marks=pytest.mark.long)]
+
+
+def _cases(request, base: str) -> dict:
+    """The cases of one truth bus (its fixture, built only when a test of it runs)."""
+    return request.getfixturevalue(base)
 
 
 def _check_named_first(report: dict, expected: list[str]) -> None:
@@ -226,7 +244,10 @@ NOT_NAMED_FIRST = {
 
 def _maybe_short(base: str, name: str, table: dict | None = None):
     why = (SHORT_OF_THE_FIGURES if table is None else table).get((base, name))
-    return pytest.param(name, marks=pytest.mark.xfail(reason=why, strict=False)) if why else name
+    marks = [pytest.mark.xfail(reason=why, strict=False)] if why else []
+    if base == "artic18":
+        marks.append(pytest.mark.long)
+    return pytest.param(name, marks=marks)
 
 
 @pytest.mark.slow
@@ -267,21 +288,21 @@ def _check_grade_against_truth(case: dict) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("base", ["city12", "artic18"])
-def test_grade_is_the_roads(city12, artic18, base):
-    cases = {"city12": city12, "artic18": artic18}[base]
+@pytest.mark.parametrize("base", BASES)
+def test_grade_is_the_roads(request, base):
+    cases = _cases(request, base)
     for name in ("grade", "grade_gentle"):
         _check_grade_against_truth(cases[name])
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("base", ["city12", "artic18"])
-def test_air_compressor_loaded_when_the_truth_was(city12, artic18, base):
+@pytest.mark.parametrize("base", BASES)
+def test_air_compressor_loaded_when_the_truth_was(request, base):
     """The share of the time the named air compressor is loaded (from AIR1's pressure) is
     the truth bus's within 0.02 (measured 0.240 vs 0.244, 0.217 vs 0.224)."""
     import polars as pl
 
-    case = {"city12": city12, "artic18": artic18}[base]["air"]
+    case = _cases(request, base)["air"]
     step = next(s for s in case["report"]["steps"] if s["effect"] == "air_compressor")
     truth = pl.read_parquet(case["folder"] / "rec" / "truth_trace.parquet")
     power = truth["air_compressor_power_w"].to_numpy()
@@ -292,12 +313,12 @@ def test_air_compressor_loaded_when_the_truth_was(city12, artic18, base):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("base", ["city12", "artic18"])
-def test_air_without_its_pressure_names_nothing_false(city12, artic18, base):
+@pytest.mark.parametrize("base", BASES)
+def test_air_without_its_pressure_names_nothing_false(request, base):
     """Without AIR1 the compressor's loaded periods are told only by a governor driven by
     the noisy brake pedal, whose phase drifts: it may stay unnamed, but no other hidden
     effect is named in its place (corrections of assumed values may be)."""
-    report = {"city12": city12, "artic18": artic18}[base]["air_without_air1"]["report"]
+    report = _cases(request, base)["air_without_air1"]["report"]
     names = {s["effect"] for s in report["steps"]}
     assert not names & (AUXILIARY_EFFECTS - {"air_compressor"}), names
 
@@ -314,24 +335,24 @@ ARTIC18_ALTERNATOR = ("artic18's hidden alternator (4.4 kW at the crank): the ro
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("base", ["city12", pytest.param("artic18", marks=pytest.mark.xfail(
-    reason=ARTIC18_ALTERNATOR, strict=False))])
-def test_hidden_alternator_named_first_and_its_fuel_found(city12, artic18, base):
+@pytest.mark.parametrize("base", ["city12", pytest.param("artic18", marks=[pytest.mark.xfail(
+    reason=ARTIC18_ALTERNATOR, strict=False), pytest.mark.long])])
+def test_hidden_alternator_named_first_and_its_fuel_found(request, base):
     """The alternator's electrical load left out of SPN 514 (2.5 / 4.4 kW at the crank): named
     first, cumulative error ≥ 5× smaller (measured 31× / 190×). Its RMSE falls to the
     control's floor (city12 428 -> 264 g/h, control 282; artic18 1133 -> 657, control
     659), not 2×: that would need 214 / 567 g/h, below what the model leaves with nothing
     hidden."""
-    report = {"city12": city12, "artic18": artic18}[base]["alternator"]["report"]
+    report = _cases(request, base)["alternator"]["report"]
     _check_named_first(report, CASES["alternator"][4])
     b, f = report["baseline"], report["final"]
     assert abs(f["cumulative_fuel_error_pct"]) * 5 <= abs(b["cumulative_fuel_error_pct"]), (b, f)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("base", ["city12", "artic18"])
-def test_gentle_hills_grade_named_first(city12, artic18, base):
-    report = {"city12": city12, "artic18": artic18}[base]["grade_gentle"]["report"]
+@pytest.mark.parametrize("base", BASES)
+def test_gentle_hills_grade_named_first(request, base):
+    report = _cases(request, base)["grade_gentle"]["report"]
     _check_named_first(report, CASES["grade_gentle"][4])
     assert report["final"]["fuel_rate_rmse_g_per_h"] * 2 <= report["baseline"]["fuel_rate_rmse_g_per_h"]
 
@@ -367,19 +388,21 @@ def test_artic18_gap_shrinks_as_the_issue_asks(artic18, name):
 
 
 @pytest.mark.slow
-def test_artic18_control_names_nothing_hidden(artic18):
+def test_artic18_control_names_nothing_hidden(artic18_control):
     # The articulated bus's road load, rotating masses and gear efficiencies differ from
     # the 12 m bus values pipeline.toml assumes and no J1939 message states them: the gap
     # may correct those (road load, inertia, mass offset) but names no hidden effect.
-    _check_control(artic18["control"]["report"], strict=False)
+    _check_control(artic18_control["report"], strict=False)
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_artic18_two_effects_at_once(artic18):
     _check_pair(artic18["fan_aircon"]["report"], CASES["fan_aircon"][4])
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_artic18_effect_outside_catalogue(artic18):
     _check_pto(artic18["pto"]["report"])
 

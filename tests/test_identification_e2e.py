@@ -20,7 +20,9 @@ sys.path.insert(0, str(REPO))
 
 from bench.accuracy import fuel_delay_error_s, fuel_map_accuracy  # noqa: E402
 
-CASES = [("city12", 5), ("city12", 9), ("artic18", 5), ("artic18", 9)]
+#: `make test`: one seed of each truth bus; the same claims on four more seeds (9 was here
+#: before issue 17) are `make test-long`'s (:data:`LONG_CASES`).
+CASES = [("city12", 5), ("artic18", 5)]
 MINUTES = 40
 
 
@@ -63,7 +65,7 @@ def test_fuel_signal_delay_within_a_tenth_of_a_second(runs, case):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("case", CASES[::2], ids=["city12", "artic18"])
+@pytest.mark.parametrize("case", CASES, ids=["city12", "artic18"])
 def test_run_folder_is_complete(runs, case):
     run = runs[case] / "run"
     for name in ("aligned.parquet", "aligned.json", "points/bins.parquet", "points/hist.parquet",
@@ -75,7 +77,8 @@ def test_run_folder_is_complete(runs, case):
 
 
 #: `make test-long`: the same fuel-map and fuel-delay claims on more seeds of both buses.
-LONG_CASES = [("city12", 3), ("city12", 13), ("artic18", 3), ("artic18", 13)]
+LONG_CASES = [("city12", 3), ("city12", 9), ("city12", 13), ("artic18", 3), ("artic18", 9),
+              ("artic18", 13)]
 
 
 @pytest.fixture(scope="session")
