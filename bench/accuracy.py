@@ -10,6 +10,7 @@ torque/torque.json, driveline/driveline.json, converter/converter.json).
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -35,21 +36,41 @@ def spn514_counts_known_auxiliaries(truth: Path) -> bool:
     return SPN2978 in omitted.get("signals", []) or "EEC3" in omitted.get("messages", [])
 
 
+def known_by_speed_nm(trace: pl.DataFrame, settings: Settings) -> Callable:
+    """The truth's known auxiliaries' torque averaged per engine-speed bin over the running
+    samples (``[identification.align.friction] bin_rpm`` bins, engine speed at least
+    ``[identification.points] min_engine_speed_rpm``): f(n), N m. On a bus without SPN 2978
+    they are inside SPN 514, which busmap fits over speed with the friction, so its map axis
+    is the bare torque less this mean at each speed (the known auxiliaries switch in time:
+    their value at the sample is not what a curve over speed can hold)."""
+    n = trace["engine_speed_rpm"].to_numpy()
+    known = trace["aux_known_torque_nm"].to_numpy()
+    width = float(settings.get("identification.align.friction.bin_rpm"))
+    running = n >= float(settings.get("identification.points.min_engine_speed_rpm"))
+    k = np.floor(n[running] / width).astype(int)
+    bins = np.unique(k)
+    centres = np.array([n[running][k == b].mean() for b in bins])
+    means = np.array([known[running][k == b].mean() for b in bins])
+    return lambda speed: np.interp(speed, centres, means)
+
+
 def visited_points(run: Path, truth: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """True (engine speed rpm, bare-engine torque N m, map torque N m) at the times of the
     run's steady samples: where the bus really was when the pipeline used its data. The map
-    torque is busmap's axis, net of what SPN 514 counts (the bare torque less the known
-    auxiliaries on a bus without SPN 2978). Speeds a hair under the map's lowest speed (an
-    idle governor settling) are read at its edge, as the bus model does."""
-    start_s = Settings.load(SHIPPED).get("synth.start_ns") / 1e9
+    torque is busmap's axis, net of what SPN 514 counts: the bare torque, and on a bus
+    without SPN 2978 less the known auxiliaries' mean at that speed
+    (:func:`known_by_speed_nm`). Speeds a hair under the map's lowest speed (an idle
+    governor settling) are read at its edge, as the bus model does."""
+    settings = Settings.load(SHIPPED)
+    start_s = settings.get("synth.start_ns") / 1e9
     trace = pl.read_parquet(truth / "truth_trace.parquet")
     samples = pl.read_parquet(run / "points" / "samples.parquet")
     t = trace["time_s"].to_numpy() + start_s
     i = np.clip(np.searchsorted(t, samples["time_s"].to_numpy() - 1e-6), 0, len(t) - 1)
     speed = trace["engine_speed_rpm"].to_numpy()[i]
     torque = (trace["engine_indicated_torque_nm"] - trace["engine_friction_torque_nm"]).to_numpy()[i]
-    known = trace["aux_known_torque_nm"].to_numpy()[i] if spn514_counts_known_auxiliaries(truth) \
-        else np.zeros_like(torque)
+    known = (known_by_speed_nm(trace, settings)(speed) if spn514_counts_known_auxiliaries(truth)
+             else np.zeros_like(torque))
     speed = np.maximum(speed, read_map(truth / "truth.vmap").speed_rpm.min())
     return speed, torque, torque - known
 

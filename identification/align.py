@@ -28,6 +28,7 @@ import numpy as np
 import polars as pl
 
 from acquisition.errors import InputError
+from identification.smoothing import centred_mean
 
 #: Messages whose absence costs something, and what.
 NEEDED = {
@@ -84,7 +85,7 @@ COLUMNS = [
     "time_s", "engine_speed_rpm", "actual_torque_pct", "friction_torque_pct",
     "parasitic_loss_pct", "reference_torque_nm", "engine_indicated_torque_nm",
     "engine_brake_torque_nm", "engine_parasitic_torque_nm", "engine_map_torque_nm",
-    "engine_friction_torque_nm", "engine_friction_raw_torque_nm", "engine_power_kw", "fuel_rate_raw_g_per_h",
+    "engine_net_torque_nm", "engine_friction_torque_nm", "engine_friction_raw_torque_nm", "engine_power_kw", "fuel_rate_raw_g_per_h",
     "fuel_rate_g_per_h", "input_shaft_speed_rpm", "output_shaft_speed_rpm",
     "converter_speed_ratio", "gearbox_ratio", "current_gear", "selected_gear",
     "lockup_engaged", "shift_in_process", "driveline_engaged", "vehicle_speed_m_per_s",
@@ -584,22 +585,33 @@ def align(folder: str | Path, cfg: dict, assumed: dict, *, fuel_lag: dict | None
     return Aligned(table, report, lag_inputs)
 
 
-def with_friction_curve(table: pl.DataFrame, friction_cfg: dict) -> tuple[pl.DataFrame, dict]:
-    """An aligned table's ``engine_map_torque_nm`` and ``engine_friction_torque_nm`` made
+def known_window_rows(cfg: dict) -> int:
+    """[identification.align] ``known_auxiliary_window_s`` in rows of the aligned grid (odd)."""
+    return 2 * int(round(cfg["friction"]["known_auxiliary_window_s"] / cfg["dt_s"] / 2)) + 1
+
+
+def with_friction_curve(table: pl.DataFrame, align_cfg: dict) -> tuple[pl.DataFrame, dict]:
+    """An aligned table's ``engine_map_torque_nm``, ``engine_net_torque_nm`` and
+    ``engine_friction_torque_nm`` made
     again from the :class:`FrictionCurve` fitted to its own rows, as :func:`align` makes
     them: for a table concatenated from recordings aligned one by one (busmap fleet), the
     curve of the whole instead of each piece's. Returns (table, the curve's summary)."""
     col = lambda c: table[c].cast(pl.Float64).fill_null(np.nan).to_numpy()
     speed, raw = col("engine_speed_rpm"), col("engine_friction_raw_torque_nm")
+    friction_cfg = align_cfg["friction"]
     curve = FrictionCurve(friction_cfg["degree"], friction_cfg["min_samples"])
     if np.isfinite(col("reference_torque_nm")).any():
         curve.fit(friction_bins(speed, raw, friction_cfg["bin_rpm"]))
     friction_nm = raw
     if curve.coef_ is not None:
         friction_nm = np.where(np.isfinite(col("friction_torque_pct")), curve.predict(speed), np.nan)
-    map_nm = col("engine_indicated_torque_nm") - friction_nm
+    indicated = col("engine_indicated_torque_nm")
+    ref = col("reference_torque_nm")
+    counted = counted_torque_nm(speed, raw, col("friction_torque_pct"), col("parasitic_loss_pct"),
+                                ref, curve, known_window_rows(align_cfg))
     return table.with_columns(
-        pl.Series("engine_map_torque_nm", map_nm, dtype=pl.Float64).fill_nan(None),
+        pl.Series("engine_map_torque_nm", indicated - friction_nm, dtype=pl.Float64).fill_nan(None),
+        pl.Series("engine_net_torque_nm", indicated - counted, dtype=pl.Float64).fill_nan(None),
         pl.Series("engine_friction_torque_nm", friction_nm, dtype=pl.Float64).fill_nan(None)
     ), curve.summary()
 
@@ -699,6 +711,34 @@ def reported_friction_nm(cols: dict[str, np.ndarray], ref_nm: float | None) -> n
     return (fric - para) * (ref_nm if ref_nm else np.nan) / 100.0
 
 
+def counted_torque_nm(speed_rpm: np.ndarray, reported_nm: np.ndarray,
+                      friction_pct: np.ndarray, parasitic_pct: np.ndarray, ref_nm,
+                      curve: FrictionCurve | None, known_window: int) -> np.ndarray:
+    """What SPN 514 counts at each sample, N m: the bare engine's friction plus the
+    auxiliaries the engine controller knows of (J1939-71), its 1 % steps smoothed. Where
+    SPN 2978 is sent: the friction curve T_f(n) plus SPN 2978 × SPN 544. Without SPN 2978 the
+    known auxiliaries are inside SPN 514, and they switch in time (an A/C clutch, the
+    alternator's electrical load), which a curve over speed cannot follow: there T_f(n) plus
+    the centred mean over ``known_window`` samples of the sample's own difference to it, i.e.
+    SPN 514 as sent, averaged over that window (measured on random buses: the steady points'
+    net torque 6-9 N m RMS off the truth, against 30-42 N m with the curve alone).
+    ``reported_nm``: (SPN 514 − SPN 2978) × SPN 544, SPN 2978 taken as 0 where absent
+    (:func:`reported_friction_nm`). NaN where SPN 514 is."""
+    reported = np.asarray(reported_nm, float)
+    para = np.asarray(parasitic_pct, float)
+    without_2978 = np.isfinite(friction_pct) & ~np.isfinite(para)
+    if curve is None or curve.coef_ is None:
+        fitted = reported
+    else:
+        fitted = np.where(np.isfinite(friction_pct), curve.predict(speed_rpm), np.nan)
+    ref = np.nan if ref_nm is None else np.asarray(ref_nm, float)
+    known = np.where(without_2978, 0.0, para * ref / 100.0)
+    if without_2978.any() and fitted is not reported:
+        deviation = centred_mean(np.where(without_2978, reported - fitted, np.nan), known_window)
+        known = np.where(without_2978 & np.isfinite(deviation), deviation, known)
+    return fitted + known
+
+
 def derive(cols: dict[str, np.ndarray], ref_nm: float | None, cfg: dict, assumed: dict,
            friction: FrictionCurve | None = None) -> dict:
     """Derived channels (docs/identification.md): torques in N m from the % of SPN 544,
@@ -714,12 +754,15 @@ def derive(cols: dict[str, np.ndarray], ref_nm: float | None, cfg: dict, assumed
     out_raw = friction_nm
     if friction is not None and friction.coef_ is not None:
         friction_nm = np.where(np.isfinite(fric), friction.predict(cols["engine_speed_rpm"]), np.nan)
+    counted = counted_torque_nm(cols["engine_speed_rpm"], out_raw, fric, cols["parasitic_loss_pct"],
+                                ref_nm, friction, known_window_rows(cfg))
     indicated = act * ref / 100.0
     out = {"reference_torque_nm": ref,
            "engine_indicated_torque_nm": indicated,
            "engine_brake_torque_nm": (act - fric) * ref / 100.0,
            "engine_parasitic_torque_nm": para * ref / 100.0,
            "engine_map_torque_nm": indicated - friction_nm,
+           "engine_net_torque_nm": indicated - counted,
            "engine_friction_torque_nm": friction_nm,
            "engine_friction_raw_torque_nm": out_raw}
     omega = cols["engine_speed_rpm"] * 2 * math.pi / 60

@@ -45,20 +45,9 @@ import polars as pl
 from acquisition.errors import InputError
 from identification.driveline import (RAD_S_PER_RPM, col, missing, near_change, per_gear,
                                       read_aligned, robust_stats, stage_document, write_json)
+from identification.smoothing import centred_mean
 
 G_M_PER_S2 = 9.80665  # standard gravity (ISO 80000-3)
-
-
-def centred_mean(x: np.ndarray, window: int) -> np.ndarray:
-    """Centred moving average over ``window`` samples (odd), NaN-aware (NaN where none)."""
-    if window <= 1:
-        return np.asarray(x, float)
-    ok = np.isfinite(x)
-    k = np.ones(window)
-    s = np.convolve(np.where(ok, x, 0.0), k, "same")
-    c = np.convolve(ok.astype(float), k, "same")
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(c >= window / 2, s / c, np.nan)
 
 
 def centred_slope(x: np.ndarray, t: np.ndarray, window: int) -> np.ndarray:

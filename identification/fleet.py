@@ -651,8 +651,7 @@ def _group_inputs(out: Path, folder: Path, members, binned, chosen, settings, ki
         table = pl.concat([pl.read_parquet(f) for f in files], how="vertical_relaxed")
         if kind == "vehicle":  # a series' buses overlap in time: each bus's rows together
             table = table.sort("time_s", maintain_order=True)
-        table, friction = with_friction_curve(
-            table, settings.section("identification.align.friction"))
+        table, friction = with_friction_curve(table, settings.section("identification.align"))
         table.write_parquet(folder / "aligned.parquet")
         rel = [os.path.relpath(f, folder) for f in files]
         docs = [_read_json(out / m["part"] / "aligned.json") for m in members if m.get("rows")]

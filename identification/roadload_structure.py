@@ -135,13 +135,18 @@ def erode(mask: np.ndarray, window: int) -> np.ndarray:
 
 
 def brake_torque_nm(df: pl.DataFrame) -> np.ndarray:
-    """(SPN 513 − T_f(n) − SPN 2978) × SPN 544, N m: align's ``engine_map_torque_nm``
-    (indicated less the smooth friction curve of SPN 514 − 2978) less the parasitic load
-    SPN 2978 the engine reports (0 where it is not sent); SPN 513 − 514 where there is no
-    map torque. The curve spares the 1 % steps of SPN 514 (13 N m on a 1300 N m engine,
-    ×q ≈ 300 N at the wheels in a low gear)."""
-    brake = col(df, "engine_map_torque_nm") - np.nan_to_num(col(df, "engine_parasitic_torque_nm"))
-    return np.where(np.isfinite(brake), brake, col(df, "engine_brake_torque_nm"))
+    """The torque the engine gives the driveline and the auxiliaries its controller does not
+    know of, N m: align's ``engine_net_torque_nm``, SPN 513 less what SPN 514 counts
+    (:func:`identification.align.counted_torque_nm`: the smooth friction curve, which spares
+    SPN 514's 1 % steps, 13 N m on a 1300 N m engine, ×q ≈ 300 N at the wheels in a low
+    gear, plus the known auxiliaries at that moment: SPN 2978, or without it SPN 514's own
+    deviation from the curve); SPN 513 − 514 where there is none (an older aligned.parquet:
+    the map torque less SPN 2978)."""
+    if "engine_net_torque_nm" in df.columns:
+        net = col(df, "engine_net_torque_nm")
+    else:
+        net = col(df, "engine_map_torque_nm") - np.nan_to_num(col(df, "engine_parasitic_torque_nm"))
+    return np.where(np.isfinite(net), net, col(df, "engine_brake_torque_nm"))
 
 
 def wheel_factor_per_m(gear: np.ndarray, bus) -> np.ndarray:

@@ -342,3 +342,28 @@ def test_despike_leaves_a_noisy_signal_alone():
     x[1000] += 30
     y, n = despike(t, x, 0.15, 8.0)
     assert n == 1 and np.isnan(y[1000])
+
+
+@pytest.mark.parametrize("sends_2978", [False, True])
+def test_net_torque_follows_known_auxiliaries_that_switch(sends_2978):
+    """What SPN 514 counts at each sample (align.counted_torque_nm): the friction curve plus
+    the known auxiliaries of that moment. A 60 N m load switching every 30 s is inside SPN
+    514 (1 % steps of 1400 N m); without SPN 2978 the curve alone misses it by ~30 N m RMS,
+    the sample's own SPN 514 averaged over 1 s by less than a step."""
+    from identification.align import FrictionCurve, counted_torque_nm, friction_bins
+
+    ref = 1400.0
+    t = np.arange(0.0, 1200.0, 0.1)
+    rng = np.random.default_rng(5)
+    n = 1200.0 + 400.0 * np.sin(t / 37.0) + rng.normal(0.0, 5.0, t.size)
+    friction = 40.0 + 50.0 * (n / 1000.0) + 25.0 * (n / 1000.0) ** 2
+    known = np.where((t // 30.0) % 2 == 1, 60.0, 0.0)
+    fric_pct = np.round((friction + known) / ref * 100.0)
+    para_pct = np.round(known / ref * 100.0) if sends_2978 else np.full(t.size, np.nan)
+    reported = (fric_pct - np.nan_to_num(para_pct)) * ref / 100.0
+    curve = FrictionCurve(2, 10).fit(friction_bins(n, reported, 50.0))
+    counted = counted_torque_nm(n, reported, fric_pct, para_pct, ref, curve, 11)
+    rms = lambda x: float(np.sqrt(np.mean(x ** 2)))  # noqa: E731
+    assert rms(counted - friction - known) < 0.5 * ref / 100.0
+    if not sends_2978:
+        assert rms(curve.predict(n) - friction - known) > 25.0  # the case the window is for

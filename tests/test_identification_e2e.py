@@ -94,3 +94,24 @@ def test_more_seeds_fuel_map_and_delay_within_issue_tolerance(long_runs, case):
     folder = long_runs[case]
     _check_fuel_map(folder)
     assert abs(fuel_delay_error_s(folder / "run", folder)) <= 0.1
+
+
+def test_the_known_auxiliaries_mean_per_speed_is_the_map_axis_without_2978():
+    """bench/accuracy.py's map axis on a bus without SPN 2978: the bare torque less the known
+    auxiliaries' mean at that speed (busmap fits them over speed with the friction), not
+    their value at the sample (a load switching in time)."""
+    import numpy as np
+    import polars as pl
+
+    from acquisition.settings import SHIPPED, Settings
+    from bench.accuracy import known_by_speed_nm
+
+    t = np.arange(0.0, 3600.0, 0.1)
+    n = 1300.0 + 600.0 * np.sin(t / 53.0)
+    mean = 20.0 + 0.02 * n
+    switched = np.random.default_rng(2).random(int(t[-1] / 0.5) + 1) < 0.5  # per 0.5 s
+    known = mean + np.where(switched[(t / 0.5).astype(int)], 10.0, -10.0)
+    trace = pl.DataFrame({"engine_speed_rpm": n, "aux_known_torque_nm": known})
+    f = known_by_speed_nm(trace, Settings.load(SHIPPED))
+    grid = np.linspace(800.0, 1800.0, 11)
+    np.testing.assert_allclose(f(grid), 20.0 + 0.02 * grid, atol=2.5)
