@@ -85,7 +85,7 @@ COLUMNS = [
     "time_s", "engine_speed_rpm", "actual_torque_pct", "friction_torque_pct",
     "parasitic_loss_pct", "reference_torque_nm", "engine_indicated_torque_nm",
     "engine_brake_torque_nm", "engine_parasitic_torque_nm", "engine_map_torque_nm",
-    "engine_net_torque_nm", "engine_friction_torque_nm", "engine_friction_raw_torque_nm", "engine_power_kw", "fuel_rate_raw_g_per_h",
+    "engine_net_torque_nm", "engine_known_auxiliary_torque_nm", "engine_friction_torque_nm", "engine_friction_raw_torque_nm", "engine_power_kw", "fuel_rate_raw_g_per_h",
     "fuel_rate_g_per_h", "input_shaft_speed_rpm", "output_shaft_speed_rpm",
     "converter_speed_ratio", "gearbox_ratio", "current_gear", "selected_gear",
     "lockup_engaged", "shift_in_process", "driveline_engaged", "vehicle_speed_m_per_s",
@@ -585,14 +585,22 @@ def align(folder: str | Path, cfg: dict, assumed: dict, *, fuel_lag: dict | None
     return Aligned(table, report, lag_inputs)
 
 
+def known_auxiliary_column(columns) -> str:
+    """The aligned column of the known auxiliaries the map axis does not hold:
+    ``engine_known_auxiliary_torque_nm``, or in an aligned.parquet from before it
+    ``engine_parasitic_torque_nm`` (SPN 2978 × SPN 544)."""
+    return ("engine_known_auxiliary_torque_nm" if "engine_known_auxiliary_torque_nm" in columns
+            else "engine_parasitic_torque_nm")
+
+
 def known_window_rows(cfg: dict) -> int:
     """[identification.align] ``known_auxiliary_window_s`` in rows of the aligned grid (odd)."""
     return 2 * int(round(cfg["friction"]["known_auxiliary_window_s"] / cfg["dt_s"] / 2)) + 1
 
 
 def with_friction_curve(table: pl.DataFrame, align_cfg: dict) -> tuple[pl.DataFrame, dict]:
-    """An aligned table's ``engine_map_torque_nm``, ``engine_net_torque_nm`` and
-    ``engine_friction_torque_nm`` made
+    """An aligned table's ``engine_map_torque_nm``, ``engine_net_torque_nm``,
+    ``engine_known_auxiliary_torque_nm`` and ``engine_friction_torque_nm`` made
     again from the :class:`FrictionCurve` fitted to its own rows, as :func:`align` makes
     them: for a table concatenated from recordings aligned one by one (busmap fleet), the
     curve of the whole instead of each piece's. Returns (table, the curve's summary)."""
@@ -612,6 +620,8 @@ def with_friction_curve(table: pl.DataFrame, align_cfg: dict) -> tuple[pl.DataFr
     return table.with_columns(
         pl.Series("engine_map_torque_nm", indicated - friction_nm, dtype=pl.Float64).fill_nan(None),
         pl.Series("engine_net_torque_nm", indicated - counted, dtype=pl.Float64).fill_nan(None),
+        pl.Series("engine_known_auxiliary_torque_nm", counted - friction_nm,
+                  dtype=pl.Float64).fill_nan(None),
         pl.Series("engine_friction_torque_nm", friction_nm, dtype=pl.Float64).fill_nan(None)
     ), curve.summary()
 
@@ -763,6 +773,7 @@ def derive(cols: dict[str, np.ndarray], ref_nm: float | None, cfg: dict, assumed
            "engine_parasitic_torque_nm": para * ref / 100.0,
            "engine_map_torque_nm": indicated - friction_nm,
            "engine_net_torque_nm": indicated - counted,
+           "engine_known_auxiliary_torque_nm": counted - friction_nm,
            "engine_friction_torque_nm": friction_nm,
            "engine_friction_raw_torque_nm": out_raw}
     omega = cols["engine_speed_rpm"] * 2 * math.pi / 60

@@ -122,6 +122,7 @@ def smoothed_grade_profile(edges: np.ndarray, mean_alt: np.ndarray, smoothing_m:
 def build_drive(out: Path, cfg: dict, settings, dem: Path | None = None) -> Drive:
     """The recorded drive of ``OUT/aligned.parquet`` as a :class:`~simulation.cycles.Cycle`
     with its measured channels (see the module docstring)."""
+    from identification.align import known_auxiliary_column
     from identification.driveline import read_aligned
     from simulation.commands import smooth_speed
     from simulation.cycles import STOP_SPEED_M_PER_S, Cycle
@@ -173,7 +174,7 @@ def build_drive(out: Path, cfg: dict, settings, dem: Path | None = None) -> Driv
             notes.append(f"aligned.parquet {column}: no value, no {name} channel")
     if "brake_pedal_pct" not in channels and _filled(df, "brake_switch") is not None:
         channels["brake_pedal_pct"] = 100.0 * _filled(df, "brake_switch")
-    par = _filled(df, "engine_parasitic_torque_nm")
+    par = _filled(df, known_auxiliary_column(df.columns))
     if par is not None and "engine_speed_rpm" in channels:
         channels["parasitic_power_w"] = par * channels["engine_speed_rpm"] * RAD_S_PER_RPM
     if road_grade is not None:

@@ -397,19 +397,26 @@ def _ambient_means(aligned: pl.DataFrame | None) -> dict[str, float]:
 
 def parasitic_torque_table(aligned: pl.DataFrame | None, step_rpm: float, min_samples: int
                            ) -> tuple[list[float], list[float]] | None:
-    """Median engine-known auxiliary torque (EEC3 SPN 2978 × reference torque,
-    ``engine_parasitic_torque_nm``) per engine-speed bin of ``step_rpm``: the
-    ``torque_table`` fallback of the auxiliary effect.  None when the ECU sends none."""
-    need = {"engine_speed_rpm", "engine_parasitic_torque_nm"}
-    if aligned is None or not need <= set(aligned.columns):
+    """Median engine-known auxiliary torque that the map axis does not hold (align's
+    ``engine_known_auxiliary_torque_nm``: EEC3 SPN 2978 × reference torque, or without SPN
+    2978 the known auxiliaries' deviation from their mean at each speed, which is inside the
+    friction curve) per engine-speed bin of ``step_rpm``: the ``torque_table`` fallback of
+    the auxiliary effect.  None when the ECU reports none."""
+    from identification.align import known_auxiliary_column
+
+    if aligned is None:
+        return None
+    column = known_auxiliary_column(aligned.columns)
+    need = {"engine_speed_rpm", column}
+    if not need <= set(aligned.columns):
         return None
     data = aligned.select(list(need)).drop_nulls().drop_nans().filter(
         pl.col("engine_speed_rpm") > 0)
-    if data.is_empty() or float(data["engine_parasitic_torque_nm"].abs().max()) == 0.0:
+    if data.is_empty() or float(data[column].abs().max()) == 0.0:
         return None
     table = (data.with_columns((pl.col("engine_speed_rpm") / step_rpm).round().alias("bin"))
              .group_by("bin").agg(pl.col("engine_speed_rpm").median().alias("speed"),
-                                  pl.col("engine_parasitic_torque_nm").median().alias("torque"),
+                                  pl.col(column).median().alias("torque"),
                                   pl.len().alias("n"))
              .filter(pl.col("n") >= min_samples).sort("speed"))
     if table.height == 0:
@@ -516,9 +523,11 @@ def bus_file(out: Path, docs: dict[str, dict | None], aligned: pl.DataFrame | No
     if table is not None:
         speed, torque = table
         power = [round(t * s * 2 * math.pi / 60, 1) for s, t in zip(speed, torque)]
-        source = ("identified: EEC3 SPN 2978 × EC1 SPN 544 × EEC1 SPN 190 (the auxiliaries the "
-                  "engine controller reports): the trace's recorded parasitic_power_w, else the "
-                  "median per engine-speed bin of aligned.parquet engine_parasitic_torque_nm")
+        source = ("identified: the auxiliaries the engine controller reports that the map "
+                  "axis does not hold (EEC3 SPN 2978 × EC1 SPN 544 × EEC1 SPN 190; without SPN "
+                  "2978 their deviation from the mean at each speed, which the friction curve "
+                  "holds): the trace's recorded parasitic_power_w, else the median per "
+                  "engine-speed bin of aligned.parquet engine_known_auxiliary_torque_nm")
         bus.effects.append({"name": "engine_reported_auxiliaries", "form": "cycle_channel",
                             "source": source, "known_to_engine": True,
                             "parameters": {"channel": "parasitic_power_w", "speed_rpm": speed,

@@ -52,7 +52,9 @@ def cumulative_fuel_g(time_s: np.ndarray, fuel_rate_g_per_h: np.ndarray) -> tupl
 
 def recorded_cycle(df, grade: np.ndarray, stop_speed: float, extra_channels: dict | None = None):
     """The recorded trace as a :class:`simulation.cycles.Cycle` from time 0, with the
-    auxiliary power the engine reports (SPN 2978 × SPN 544 × ω) as ``parasitic_power_w``
+    auxiliary power the engine reports that the map axis does not hold (SPN 2978 × SPN 544 ×
+    ω; without SPN 2978 the known auxiliaries' deviation from their mean, align's
+    ``engine_known_auxiliary_torque_nm``) as ``parasitic_power_w``
     (and ``extra_channels``, arrays per sample)."""
     from simulation.cycles import Cycle
 
@@ -60,7 +62,9 @@ def recorded_cycle(df, grade: np.ndarray, stop_speed: float, extra_channels: dic
     v = np.nan_to_num(col(df, "vehicle_speed_m_per_s"), nan=0.0)
     v = np.where(v < stop_speed, 0.0, v)
     omega = col(df, "engine_speed_rpm") * 2 * np.pi / 60
-    parasitic = col(df, "engine_parasitic_torque_nm") * omega
+    from identification.align import known_auxiliary_column
+
+    parasitic = col(df, known_auxiliary_column(df.columns)) * omega
     channels = {"parasitic_power_w": parasitic} if np.isfinite(parasitic).any() else {}
     channels.update(extra_channels or {})
     return Cycle(t - t[0], v, grade, v < stop_speed, "recording", channels=channels)

@@ -398,3 +398,21 @@ def test_vtcc_overrun_rows_follow_the_coupling_point():
     assert counts["overrun_rows"] == 2 and not extra[-1] and extra[-3]
     without, _, _ = converter_curve(ident, 2, None)
     assert without.speed_ratio[-1] == 1.0
+
+
+def test_known_auxiliaries_without_2978_are_the_effect_the_map_axis_lacks():
+    """Without SPN 2978 (engine_parasitic_torque_nm 0) the known auxiliaries' deviation from
+    their mean at each speed (align's engine_known_auxiliary_torque_nm) is what the bus
+    model must add on a recorded drive: the effect's table is its median per speed (~0,
+    the mean is in the friction curve), and an aligned.parquet of before that column still
+    gives SPN 2978's table."""
+    from identification.maps import parasitic_torque_table
+
+    speed = np.tile(np.linspace(600, 2000, 15), 40)
+    switching = np.where(np.arange(speed.size) % 7 < 3, 12.0, -9.0)
+    new = pl.DataFrame({"engine_speed_rpm": speed, "engine_parasitic_torque_nm": 0.0 * speed,
+                        "engine_known_auxiliary_torque_nm": switching})
+    speeds, torque = parasitic_torque_table(new, 100.0, 10)
+    assert len(speeds) == 15 and max(abs(t) for t in torque) <= 12.0
+    old = new.drop("engine_known_auxiliary_torque_nm")
+    assert parasitic_torque_table(old, 100.0, 10) is None  # SPN 2978 all 0: nothing to add
