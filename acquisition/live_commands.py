@@ -98,6 +98,15 @@ def _dbc_hash(settings: Settings, given: str | None) -> str | None:
     return sha256_file(path)
 
 
+def _ready(line: str) -> None:
+    """Say that the command is ready, once: a line on stderr (a script waits for it) and
+    READY=1 to systemd (``Type=notify``, acquisition/sd_notify.py)."""
+    from acquisition.sd_notify import notify
+
+    print(line, file=sys.stderr, flush=True)
+    notify(f"READY=1\nSTATUS={line}")
+
+
 def _run_log(args) -> int:
     from acquisition.python_can import import_can
 
@@ -120,9 +129,11 @@ def _run_log(args) -> int:
 
         gps = GpsReader(open_source(args.gps, default_baud=sec["gps_baud"]), retry_s=sec["gps_retry_s"])
     status = sys.stderr.isatty() if args.status is None else args.status
-    logger = BusLogger(cfg, gps=gps, status=status, dbc_sha256=_dbc_hash(settings, args.dbc))
-    print(f"busmap log: {cfg.interface} {', '.join(cfg.channels)} -> {out_dir} "
-          f"(listen-only; SIGTERM or Ctrl-C stops)", file=sys.stderr)
+    where = f"{cfg.interface} {', '.join(cfg.channels)}"
+    logger = BusLogger(cfg, gps=gps, status=status, dbc_sha256=_dbc_hash(settings, args.dbc),
+                       on_ready=lambda: _ready(f"busmap log: listening on {where} -> {out_dir}"))
+    print(f"busmap log: opening {where} (listen-only; SIGTERM or Ctrl-C stops)",
+          file=sys.stderr, flush=True)
     old = _install_signals(logger.stop)
     try:
         summary = logger.run(duration_s=args.duration)
@@ -195,6 +206,7 @@ def _run_replay(args) -> int:
                                retry_s=sec["retry_s"],
                                max_retries=sec["max_retries"], stop=stop,
                                progress=rp.print_progress if sys.stderr.isatty() else None)
+        _ready(f"busmap replay: sending on {interface} {args.channel}")
         report = replayer.run(lambda: rp.recording_frames(rec, args.bus), loop=args.loop)
     finally:
         _restore_signals(old)

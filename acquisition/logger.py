@@ -602,13 +602,15 @@ class BusLogger:
 
     def __init__(self, cfg: LoggerConfig, *, bus_factory: Callable = open_bus, gps=None,
                  writer_factory: Callable = McapFrameWriter, status: bool = False,
-                 status_stream=None, dbc_sha256: str | None = None) -> None:
+                 status_stream=None, dbc_sha256: str | None = None,
+                 on_ready: Callable[[], None] | None = None) -> None:
         if not cfg.channels:
             raise BusmapError("busmap log needs at least one --channel")
         if len(set(cfg.channels)) != len(cfg.channels):
             raise BusmapError(f"a channel is named twice: {cfg.channels}")
         self.cfg = cfg
         self.bus_factory, self.gps, self.writer_factory = bus_factory, gps, writer_factory
+        self.on_ready = on_ready  # called once every bus is open and its receiver runs
         self.status, self.status_stream = status, status_stream or sys.stderr
         self.dbc_sha256 = dbc_sha256
         self.queue: queue.Queue = queue.Queue(maxsize=cfg.queue_blocks)
@@ -720,6 +722,8 @@ class BusLogger:
         if self.gps is not None:
             self.gps.start(self)
         self.ready.set()
+        if self.on_ready is not None:
+            self.on_ready()
         fatal: BaseException | None = None
         try:
             self._loop(t_start, duration_s)

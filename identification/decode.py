@@ -30,6 +30,7 @@ from identification.decode_kernel import (
     ERROR_FRAME, REMOTE_FRAME, SPECIAL_BUCKETS, STANDARD_ID, TRANSPORT, UNKNOWN_PGN, MessageKernel,
     bucket_frames,
 )
+from identification.repeats import RepeatFilter
 from acquisition.signal_plan import (
     NULL_KINDS, MessagePlan, compile_database, load_database, null_kind, physical_values,
     raw_values,
@@ -106,13 +107,15 @@ class Decoder:
 
     def __init__(self, plans: dict[int, MessagePlan], out_dir: Path | None, *,
                  chunk_frames: int, compression: str, transport: TransportReassembler,
-                 threads: int = 2, use_kernel: bool = True) -> None:
+                 threads: int = 2, use_kernel: bool = True, repeat_horizon_s: float = 10.0
+                 ) -> None:
         self.plans = plans
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.chunk_frames = int(chunk_frames)
         self.compression = compression
         self.transport = transport
         self.claims = AddressClaimTable()
+        self.repeats = RepeatFilter(repeat_horizon_s)
         self._lut = np.full(PGN_SPACE, -1, np.int32)
         self._order = list(plans.values())
         for i, plan in enumerate(self._order):
@@ -174,9 +177,15 @@ class Decoder:
 
     # -- one chunk -------------------------------------------------------------------
     def _decode_chunk(self, chunk: FrameBatch) -> None:
-        base = self._frames_seen
+        frame_index = np.arange(self._frames_seen, self._frames_seen + len(chunk))
         self._frames_seen += len(chunk)
         bus = self._global_bus(chunk)
+        keep = self.repeats.keep(chunk.timestamp_ns, bus, chunk.arbitration_id, chunk.flags,
+                                 chunk.length, chunk.data)
+        if not keep.all():  # the logger's repeats, not the bus's frames: counted, left out
+            rows = np.flatnonzero(keep)
+            self.counts["repeated_frames"] += int(len(chunk) - rows.size)
+            chunk, bus, frame_index = chunk.take(rows), bus[rows], frame_index[rows]
         pgn, sa, da, bucket, order, starts = bucket_frames(
             chunk.arbitration_id, chunk.flags, self._lut, PGN_TP_CM, PGN_TP_DT, len(self._order))
         sizes = np.diff(starts)
@@ -199,7 +208,8 @@ class Decoder:
             if rows.size:
                 if plan.pgn == PGN_ADDRESS_CLAIMED:
                     self.claims.update(chunk.take(rows))
-                jobs.append(self._chained(plan.name, self._emit_rows, plan, chunk, bus, sa, da, rows, words, base))
+                jobs.append(self._chained(plan.name, self._emit_rows, plan, chunk, bus, sa, da, rows, words,
+                                          frame_index))
         # Messages decode in parallel, and this chunk's decoding overlaps the next chunk's
         # bucketing; two chunks in flight at most, so memory stays bounded.
         self._inflight.append(jobs)
@@ -263,10 +273,11 @@ class Decoder:
                        np.array([len(m.data) for m in msgs], np.int32),
                        None, lambda: data)
 
-    def _emit_rows(self, plan: MessagePlan, chunk: FrameBatch, bus, sa, da, rows, words, base) -> None:
+    def _emit_rows(self, plan: MessagePlan, chunk: FrameBatch, bus, sa, da, rows, words,
+                   frame_index) -> None:
         kernel = self._kernels.get(plan.name) if words is not None else None
         self._emit(plan, chunk.timestamp_ns[rows], bus[rows], sa[rows], da[rows],
-                   chunk.length[rows], base + rows,
+                   chunk.length[rows], frame_index[rows],
                    lambda: chunk.data[rows], kernel=kernel, words=words, rows=rows,
                    all_lengths=chunk.length)
 
@@ -420,13 +431,17 @@ class Decoder:
             "transport": {**self.transport.stats,
                           "reassembled_unknown_pgn": dict(self.tp_decoded_unknown)},
             "address_claims": self._claims_summary(),
+            "repeats": {"frames": self.repeats.count, "examples": self.repeats.examples,
+                        "horizon_s": self.repeats.horizon_ns / 1e9,
+                        "what": "exact repeats (same time, bus, id, flags, length, data): the "
+                                "logger's, left out of every table"},
             "seconds": round(time.perf_counter() - self._started, 3),
         }
 
 
 def decode_batches(batches: Iterable[FrameBatch], dbc_path: str | Path, out_dir: Path | None,
                    *, chunk_frames: int, compression: str, transport: dict,
-                   threads: int = 2, use_kernel: bool = True,
+                   threads: int = 2, use_kernel: bool = True, repeat_horizon_s: float = 10.0,
                    progress=None) -> tuple[dict, Decoder]:
     """Decode a stream of batches; returns the summary and the decoder (for ``tables_``)."""
     plans = compile_database(load_database(dbc_path), dbc_path)
@@ -434,7 +449,7 @@ def decode_batches(batches: Iterable[FrameBatch], dbc_path: str | Path, out_dir:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
     decoder = Decoder(plans, out_dir, chunk_frames=chunk_frames, compression=compression,
                       transport=TransportReassembler(**transport), threads=threads,
-                      use_kernel=use_kernel)
+                      use_kernel=use_kernel, repeat_horizon_s=repeat_horizon_s)
     for batch in prefetch(batches):
         decoder.feed(batch)
         if progress is not None:
@@ -501,7 +516,8 @@ def format_summary(summary: dict) -> str:
     lines.append("")
     lines.append(f"frames {summary['frames']}: unknown PGN {c.get('unknown_frames', 0)}, "
                  f"transport {c.get('transport_frames', 0)}, 11-bit {c.get('not_j1939_11bit', 0)}, "
-                 f"error {c.get('error_frames', 0)}, remote {c.get('remote_frames', 0)}")
+                 f"error {c.get('error_frames', 0)}, remote {c.get('remote_frames', 0)}, "
+                 f"repeated (left out) {c.get('repeated_frames', 0)}")
     lines.append(f"TP sessions: complete BAM {t.get('complete_bam', 0)}, RTS/CTS "
                  f"{t.get('complete_rts_cts', 0)}, broken {t.get('broken', 0)} {t.get('broken_by_reason', {})}")
     for name, m in summary["messages"].items():

@@ -42,6 +42,7 @@ def run(args) -> int:
     batches = read_frames(args.recording, report=report)
     summary, _ = decode_batches(batches, dbc, args.output, chunk_frames=cfg["chunk_frames"],
                                 compression=cfg["compression"], threads=cfg["threads"],
+                                repeat_horizon_s=cfg["repeat_horizon_s"],
                                 transport=settings.section("decode.transport"),
                                 progress=progress)
     if progress:

@@ -36,8 +36,10 @@ Incremental: ``OUT/manifest.json`` holds every file's path, size, mtime, SHA-256
 and where its part is, and every vehicle's fuel delay; a file whose size and mtime and
 neighbours within its halo are unchanged is not decoded again; a vehicle with a new file
 gets its delay fitted again and its files' phase 2 run again; a group whose members'
-points and settings are unchanged is not merged again. Bad files (corrupt, truncated, no
-vehicle in the metadata) are reported in ``OUT/fleet.json`` with their name and reason.
+points and settings are unchanged is not merged again. Bad files (corrupt, truncated) are
+reported in ``OUT/fleet.json`` with their name and reason; a file whose metadata names no
+vehicle (an imported log) is the vehicle its folder names, else its stem
+(:func:`vehicle_from_path`; ``vehicle_source`` says which).
 
 Dask: ``dask.distributed`` (https://distributed.dask.org): a ``LocalCluster`` of worker
 processes, or any scheduler address (dask-jobqueue, dask-kubernetes). A worker that dies
@@ -130,24 +132,38 @@ def _guarded(path: str, work) -> dict:
     return result
 
 
-def scan_file(path: str) -> dict:
+def vehicle_from_path(root: Path, path: Path) -> tuple[str, str]:
+    """The vehicle a file's place names when its metadata does not (an imported log, a
+    logger without ``--vehicle``): the folder under the fleet's root (``DIR/<vehicle>/…``),
+    else the file's stem; and which of the two it was."""
+    rel = Path(path).relative_to(root)
+    if len(rel.parts) > 1:
+        return rel.parts[0], "folder"
+    return rel.stem, "file name"
+
+
+def scan_file(path: str, fallback: tuple[str, str] | None = None) -> dict:
     """What the plan needs of a file before any work (a cheap task: the summary's chunk
-    index): size, mtime, SHA-256, vehicle, first and last frame time."""
+    index): size, mtime, SHA-256, vehicle (the recording's metadata, else ``fallback`` =
+    (vehicle, where it came from), :func:`vehicle_from_path`) and where it came from, first
+    and last frame time."""
     def work():
         from acquisition.mcap_format import read_metadata, sha256_file, summarize
 
         st = os.stat(path)
-        vehicle = vehicle_of(read_metadata(path))
+        vehicle, source = vehicle_of(read_metadata(path)), "metadata"
         if vehicle is None:
-            raise InputError("no vehicle in the recording's metadata (busmap.recording vehicle)",
-                             path=path)
+            if fallback is None:
+                raise InputError("no vehicle in the recording's metadata (busmap.recording "
+                                 "vehicle)", path=path)
+            vehicle, source = fallback
         info = summarize(path)
         if not info["frames"]:
             raise InputError("no CAN frames" + (f" ({info['lost'].get(str(path))})"
                                                 if info["truncated"] else ""), path=path)
         sha = sha256_file(path)
         return {"status": "scanned", "size": st.st_size, "mtime_ns": st.st_mtime_ns,
-                "sha256": sha, "id": sha[:16], "vehicle": vehicle,
+                "sha256": sha, "id": sha[:16], "vehicle": vehicle, "vehicle_source": source,
                 "date": utc_date(info["start_ns"]), "start_ns": info["start_ns"],
                 "end_ns": info["end_ns"]}
     st = os.stat(path)  # also for a bad file: it is not scanned again until it changes
@@ -384,8 +400,9 @@ def _finish(member: dict, fuel_lag: dict, out: Path, config: str, key: str) -> d
 
 def _file_result(member: dict, stages: dict, key: str, rows: int, done: Path) -> dict:
     ok = all(s["status"] in ("ok", "partial") for s in stages.values())
-    result = {k: member.get(k) for k in ("id", "sha256", "vehicle", "date", "frames", "start_ns",
-                                         "end_ns", "tables", "part", "notes", "own_s", "halo_s")}
+    result = {k: member.get(k) for k in ("id", "sha256", "vehicle", "vehicle_source", "date",
+                                         "frames", "start_ns", "end_ns", "tables", "part",
+                                         "notes", "own_s", "halo_s")}
     result.update(status="ok" if ok else "partial", settings_key=key, stages=stages, rows=rows,
                   fuel_lag=None)
     aligned = _read_json(done.parent / "aligned.json")
@@ -836,14 +853,19 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
         rel = str(f.relative_to(root))
         old = manifest["files"].get(rel)
         st = f.stat()
+        # a file once failed for naming no vehicle is scanned again: its place names one now
+        failed_for_good = old is not None and old.get("status") == "failed" \
+            and "no vehicle in the recording's metadata" not in (old.get("reason") or "")
         if old and old.get("size") == st.st_size and old.get("mtime_ns") == st.st_mtime_ns \
-                and (old.get("sha256") or old.get("status") == "failed"):
+                and (old.get("sha256") or failed_for_good):
             entries[rel] = dict(old)
         else:
             to_scan.append(f)
     scans = client.gather(client.map(scan_file, [str(f.resolve()) for f in to_scan],
+                                     [vehicle_from_path(root, f) for f in to_scan],
                                      pure=False, retries=int(cfg["retries"]))) if to_scan else []
-    _count_wire(wire, "scan", [(str(f.resolve()),) for f in to_scan], scans)
+    _count_wire(wire, "scan", [(str(f.resolve()), vehicle_from_path(root, f)) for f in to_scan],
+                scans)
     for f, res in zip(to_scan, scans):
         entries[str(f.relative_to(root))] = res
     for rel, r in entries.items():
@@ -936,7 +958,8 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
         m.update(status=res["status"], reason=res.get("reason"), rows=res.get("rows", 0),
                  stages=res.get("stages", m.get("stages")), settings_key=res.get("settings_key"))
     map_s = time.perf_counter() - t_map
-    keep = ("path", "size", "mtime_ns", "sha256", "id", "vehicle", "date", "status", "reason",
+    keep = ("path", "size", "mtime_ns", "sha256", "id", "vehicle", "vehicle_source", "date",
+            "status", "reason",
             "part", "frames", "rows", "start_ns", "end_ns", "stages", "notes", "prepared",
             "settings_key", "own_s", "halo_s", "tables")
     for rel, r in entries.items():  # a duplicate has its original's outcome
@@ -1000,6 +1023,11 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
                     for r in todo if r.get("attempts", 1) > 1],
         "duplicates": duplicates, "removed": removed,
         "vehicles": {v: len(m) for v, m in sorted(vehicles.items())},
+        # files whose metadata names no vehicle (imported logs): the vehicle their place names
+        "vehicle_from_place": [{"file": rel, "vehicle": r.get("vehicle"),
+                                "from": r.get("vehicle_source")}
+                               for rel, r in sorted(results.items())
+                               if r.get("vehicle_source") not in (None, "metadata")],
         "fuel_lag": {v: lags[v]["fuel_lag"]["delay_s"] for v in sorted(lags)},
         "fuel_lag_refitted": [v for v, _, _ in fits],
         "series": {s: sorted({m["vehicle"] for m in ms}) for s, ms in sorted(series.items())},

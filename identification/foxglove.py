@@ -548,6 +548,7 @@ def export_recording(batches: Iterable, out: str | os.PathLike, *, settings, sou
     with tempfile.TemporaryDirectory(prefix=".busmap-decoded-", dir=out.parent) as scratch:
         summary, _ = decode_batches(batches, dbc, Path(scratch), chunk_frames=cfg["chunk_frames"],
                                     compression=cfg["compression"], threads=cfg["threads"],
+                                    repeat_horizon_s=cfg["repeat_horizon_s"],
                                     transport=settings.section("decode.transport"))
         summary["input"] = {"path": str(source)}
         summary["dbc"] = str(dbc)

@@ -1,6 +1,6 @@
 """``OUT/gap_report.html``: residual over time before and after, cumulative fuel measured vs
 simulated before and after, the regime table and the candidate ranking of every step
-(matplotlib PNGs, Agg backend, in ``OUT/gap/``)."""
+(matplotlib PNGs, Agg backend, in ``OUT/gap/`` and embedded in the page)."""
 from __future__ import annotations
 
 import html
@@ -97,6 +97,10 @@ def _standstill(still: dict | None) -> str:
 
 
 def write_html(out: Path, report: dict, drive, windows, measured_w, baseline, final) -> Path:
+    """gap_report.html, its plots embedded (it holds no external reference; the PNGs stay
+    in ``OUT/gap/`` too)."""
+    from identification.report import embedded_png
+
     plots = _plots(out, drive, windows, measured_w, baseline, final)
     m = lambda d: (f"RMSE {d['fuel_rate_rmse_g_per_h']:.0f} g/h, cumulative "  # noqa: E731
                    f"{d['cumulative_fuel_error_pct']:+.2f} %, R² {d['r2']:.4f}")
@@ -125,12 +129,13 @@ def write_html(out: Path, report: dict, drive, windows, measured_w, baseline, fi
                          f"{r['after']['fuel_rate_rmse_g_per_h']:.0f} g/h, cumulative "
                          f"{r['after']['cumulative_fuel_error_pct']:+.2f} %</p>")
     for file, title in plots:
-        parts.append(f"<h3>{html.escape(title)}</h3><img src='{file}' width='100%'>")
+        parts.append(f"<h3>{html.escape(title)}</h3>" + embedded_png(out, file, title))
     ranking_plots = dict(_ranking_plot(out, report["rankings"]))
     for k, ranking in enumerate(report["rankings"], start=1):
         parts.append(f"<h2>Candidate ranking, step {k}</h2>")
-        if f"gap/ranking_{k}.png" in ranking_plots:
-            parts.append(f"<img src='gap/ranking_{k}.png'>")
+        rel = f"gap/ranking_{k}.png"
+        if rel in ranking_plots:
+            parts.append(embedded_png(out, rel, ranking_plots[rel]))
         rows = [{**c, "standstill": _standstill(c.get("standstill"))} for c in ranking]
         parts.append(_table(rows, ["effect", "accepted", "cv_improvement_pct", "cv_t",
                                    "delta_bic", "standstill", "why", "uses", "parameters"]))

@@ -83,13 +83,22 @@ def _decode_document(summary: dict) -> dict:
             "elapsed_s": summary.get("seconds")}
 
 
+def _decoded_input(out: Path) -> str | None:
+    """The recording decode read (decoded/summary.json), for a run folder made stage by
+    stage (``make maps``), which has no run log."""
+    summary = read_stage_json(out / "decoded" / "summary.json") or {}
+    path = (summary.get("input") or {}).get("path")
+    return str(path) if path else None
+
+
 def collect(out: str | Path, stages: list[str]) -> dict:
     """run.json's content: every stage's document (or why there is none), the run log."""
     out = Path(out)
     log = read_stage_json(out / RUN_LOG) or {}
     logged = {s["stage"]: s for s in log.get("stages", []) if isinstance(s, dict)}
     result: dict[str, Any] = {"version": VERSION, "run_folder": out.resolve().name,
-                              "recording": log.get("recording"), "dem": log.get("dem"),
+                              "recording": log.get("recording") or _decoded_input(out),
+                              "dem": log.get("dem"),
                               "config": log.get("config"), "stages": {},
                               "not_identified": []}
     for stage in stages:
@@ -390,7 +399,9 @@ def _table(rows: list[tuple], header: tuple[str, ...]) -> str:
     return f"<table><tr>{head}</tr>{body}</table>"
 
 
-def _img(out: Path, rel: str, title: str) -> str:
+def embedded_png(out: Path, rel: str, title: str) -> str:
+    """A figure whose PNG ``out/rel`` is in the page itself (base64), so the page holds no
+    external reference and can be mailed on its own."""
     file = out / rel
     if not file.is_file() or file.suffix.lower() != ".png":
         return f"<p class='miss'>plot {_esc(rel)} listed but not found</p>"
@@ -420,15 +431,19 @@ def render_html(out: Path, run: dict, title: str) -> str:
                         ("stage", "what", "why")) if missing else
                  "<p>Everything the pipeline identifies was identified.</p>")
     parts.append("</div><h2>Stages</h2>")
+    # The wall time (the stage's command, imports included) is known only to busmap run's
+    # log; a folder made stage by stage has the stages' own times alone.
+    walls = any(d.get("wall_s") is not None for d in run["stages"].values())
+    heads = ("stage", "status", "stage time s") + (("wall time s",) if walls else ())
     rows = [(name, f"<span class='{_esc(d.get('status'))}'>{_esc(d.get('status'))}</span>",
              d.get("elapsed_s"), d.get("wall_s")) for name, d in run["stages"].items()]
-    head = "".join(f"<th>{h}</th>" for h in ("stage", "status", "stage time s", "wall time s"))
+    head = "".join(f"<th>{h}</th>" for h in heads)
     body = "".join(f"<tr><td>{_esc(r[0])}</td><td>{r[1]}</td><td>{_fmt(r[2])}</td>"
-                   f"<td>{_fmt(r[3])}</td></tr>" for r in rows)
+                   + (f"<td>{_fmt(r[3])}</td>" if walls else "") + "</tr>" for r in rows)
     parts.append(f"<table><tr>{head}</tr>{body}</table>")
     total = sum(float(d.get("wall_s") or d.get("elapsed_s") or 0) for d in run["stages"].values())
     parts.append(f"<p>total {total:.1f} s</p><h2>Plots</h2>")
-    parts += [_img(out, p["file"], p["title"]) for p in run["report"]["plots"]]
+    parts += [embedded_png(out, p["file"], p["title"]) for p in run["report"]["plots"]]
     if run["report"]["skipped_plots"]:
         parts.append(_table([(s["plot"], s["why"]) for s in run["report"]["skipped_plots"]],
                             ("plot not drawn", "why")))
@@ -443,7 +458,7 @@ def render_html(out: Path, run: dict, title: str) -> str:
             parts.append(_table(counts, ("count", "value")))
         for plot in doc.get("plots") or []:
             if isinstance(plot, dict) and plot.get("file"):
-                parts.append(_img(out, plot["file"], plot.get("title", plot["file"])))
+                parts.append(embedded_png(out, plot["file"], plot.get("title", plot["file"])))
     parts.append("</body></html>")
     return "\n".join(parts)
 

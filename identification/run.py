@@ -155,8 +155,9 @@ def run_stage(parser, stage: Stage, recording: Path, out: Path, config: str | No
     except SystemExit as exc:  # argparse refused the arguments
         entry.update(status="error", error=f"bad arguments (exit {exc.code})")
     except Exception as exc:  # noqa: BLE001 - a bug in a stage must not end the run
-        entry.update(status="error", error=f"internal error: {type(exc).__name__}: {exc} "
-                                           f"(traceback in {entry['log']})")
+        entry.update(status="error", internal=True,
+                     error=f"internal error: {type(exc).__name__}: {exc} "
+                           f"(traceback in {entry['log']})")
         buffer.write(traceback.format_exc())
     entry["elapsed_s"] = round(time.perf_counter() - start, 3)
     log_file.write_text(buffer.getvalue(), encoding="utf-8")
@@ -211,11 +212,24 @@ def _write_log(out: Path, log: dict, elapsed_s: float) -> None:
     (out / RUN_LOG).write_text(json.dumps(log, indent=1) + "\n", encoding="utf-8")
 
 
+#: busmap run's exit status when a stage failed by a bug of busmap's (not by its data).
+EXIT_INTERNAL = 3
+
+
+def internal_errors(log: dict) -> list[dict]:
+    """The stages that ended in an internal error: a bug, never a data problem (a data
+    problem is a stage's not_identified with its reason)."""
+    return [s for s in log["stages"] if s.get("internal")]
+
+
 def exit_status(log: dict) -> int:
-    """0 when anything could be done: the recording was decoded."""
+    """0 when anything could be done: the recording was decoded and no stage failed by a
+    bug; 2 when decode failed; :data:`EXIT_INTERNAL` when a stage had an internal error."""
     decode = next((s for s in log["stages"] if s["stage"] == "decode"), None)
     if decode is not None and decode.get("status") != "ok":
         return 2
+    if internal_errors(log):
+        return EXIT_INTERNAL
     return 0
 
 

@@ -27,7 +27,7 @@ def run_command(sub) -> None:
 
 
 def run(args) -> int:
-    from identification.run import exit_status, print_where, run_all
+    from identification.run import EXIT_INTERNAL, exit_status, internal_errors, print_where, run_all
 
     if not args.recording.exists():
         raise InputError("no such recording", path=args.recording)
@@ -40,6 +40,11 @@ def run(args) -> int:
                   progress=lambda line: print(line, file=sys.stderr, flush=True))
     print_where(args.output, log)
     status = exit_status(log)
+    if status == EXIT_INTERNAL:
+        names = ", ".join(s["stage"] for s in internal_errors(log))
+        print(f"busmap run: internal error in {names} (a bug of busmap's, not of the data: "
+              f"the traceback is in {args.output}/logs/); the other stages ran", file=sys.stderr)
+        return status
     if status:
         raise BusmapError(f"{args.recording}: nothing could be identified: decode failed "
                           f"({log['stages'][0].get('error')})")

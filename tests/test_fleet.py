@@ -474,6 +474,33 @@ def test_corrupt_and_truncated_files_are_reported(fleet_dir, client, settings):
     assert {f["file"] for f in again["failed"]} == set(failed)
 
 
+def test_files_without_a_vehicle_are_named_by_their_place(fleet_dir, client, settings):
+    """An imported log has no vehicle in its metadata: it is the vehicle of its folder
+    (DIR/<vehicle>/...), else of its file stem, and fleet.json says which; none fails."""
+    from acquisition.mcap_format import McapFrameWriter, iter_batches, read_metadata
+    from identification.fleet import run_fleet
+
+    base, root, _ = fleet_dir
+    bare = base / "bare"
+    (bare / "bus-77").mkdir(parents=True)
+    for src, dest in ((root / "city-a" / "day0.mcap", bare / "bus-77" / "monday.mcap"),
+                      (root / "artic-b" / "day0.mcap", bare / "loose-log.mcap")):
+        with McapFrameWriter(dest) as writer:  # what `busmap import` writes without --vehicle
+            for batch in iter_batches(src):
+                writer.write(batch)
+        assert not (read_metadata(dest).get("busmap.recording") or {}).get("vehicle")
+    report = run_fleet(bare, base / "bare-out", client, settings, groups=False,
+                       progress=lambda line: None)
+    assert report["failed"] == [], report["failed"]
+    assert report["vehicles"] == {"bus-77": 1, "loose-log": 1}
+    on_disk = json.loads((base / "bare-out" / "fleet.json").read_text())
+    assert on_disk["vehicle_from_place"] == [
+        {"file": "bus-77/monday.mcap", "vehicle": "bus-77", "from": "folder"},
+        {"file": "loose-log.mcap", "vehicle": "loose-log", "from": "file name"}]
+    manifest = json.loads((base / "bare-out" / "manifest.json").read_text())["files"]
+    assert {f["vehicle_source"] for f in manifest.values()} == {"folder", "file name"}
+
+
 def _rewrite_small_chunks(src: Path, dest: Path) -> None:
     """The recording in 64 KiB chunks, as the logger flushes them (not synth's one chunk)."""
     from acquisition.mcap_format import McapFrameWriter, iter_batches, read_metadata

@@ -198,6 +198,11 @@ def _check_outputs(case: dict) -> None:
         assert (out / step["bus_file"]).is_file()
     assert (out / "gap_report.html").is_file()
     assert (out / "gap" / "residual.png").is_file()
+    # the page holds its plots (it can be mailed on its own): no reference out of it
+    page = (out / "gap_report.html").read_text(encoding="utf-8")
+    refs = re.findall(r"""(?:src|href)=['"]([^'"]*)['"]""", page)
+    assert len(refs) >= 2 and all(r.startswith("data:image/png;base64,") for r in refs), \
+        [r[:40] for r in refs if not r.startswith("data:")]
     assert all("why" in r for r in report["rejected"])
     if report["steps"]:
         from simulation.bus import load_bus

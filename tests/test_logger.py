@@ -700,3 +700,73 @@ def test_kernel_queue_overflow_is_counted_across_sockets():
     c.note_kernel_drops(2)  # the interface came back: a new socket counts from 0
     assert c.dropped_by_kernel == 11
     assert "_kernel_base" not in c.as_dict() and c.as_dict()["dropped_by_kernel"] == 11
+
+
+# ----------------------------------------------------------------------------- readiness
+def test_on_ready_comes_when_every_bus_listens(tmp_path):
+    """Frames sent the moment the logger says it is ready (no sleep) are all recorded."""
+    channels = [_channel(), _channel()]
+    msgs = _messages(300, seed=4, fd=False)
+    calls = []
+
+    def ready():
+        calls.append(time.monotonic())
+        for ch in channels:
+            bus = can.Bus(interface="virtual", channel=ch, preserve_timestamps=True)
+            for m in msgs:
+                bus.send(m)
+            bus.shutdown()
+
+    logger = BusLogger(_cfg(tmp_path, channels), on_ready=ready)
+    summary = logger.run(duration_s=1.0)
+    assert len(calls) == 1
+    assert summary.frames_written == 2 * len(msgs) and summary.dropped_by_busmap == 0
+
+
+def test_sd_notify_reaches_the_service_manager_socket(tmp_path):
+    import tempfile
+
+    from acquisition.sd_notify import notify
+
+    assert notify("READY=1", environ={}) is False  # not run by systemd
+    with tempfile.TemporaryDirectory(dir="/tmp") as folder:  # a short path (108 bytes at most)
+        path = os.path.join(folder, "notify")
+        for address, bind in ((path, path), ("@busmap-test-" + uuid.uuid4().hex[:8], None)):
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            sock.bind(bind if bind else "\0" + address[1:])
+            sock.settimeout(5)
+            try:
+                assert notify("READY=1\nSTATUS=listening", environ={"NOTIFY_SOCKET": address})
+                assert sock.recv(4096) == b"READY=1\nSTATUS=listening"
+            finally:
+                sock.close()
+        assert notify("READY=1", environ={"NOTIFY_SOCKET": path + ".gone"}) is False
+
+
+def test_busmap_log_says_when_it_listens(tmp_path):
+    """`busmap log`: "opening" before the buses are open, "listening on" once they are, and
+    READY=1 to $NOTIFY_SOCKET at the same moment."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(dir="/tmp") as folder:
+        address = os.path.join(folder, "notify")
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        sock.bind(address)
+        sock.settimeout(60)
+        try:
+            res = subprocess.run(
+                [sys.executable, "-m", "acquisition.cli", "--config", str(REPO / "pipeline.toml"),
+                 "log", "--interface", "virtual", "--channel", "ready-test", "-o",
+                 str(tmp_path / "rec"), "--duration", "0.5", "--no-status"],
+                cwd=REPO, capture_output=True, text=True, timeout=120,
+                env={**os.environ, "NOTIFY_SOCKET": address})
+            assert res.returncode == 0, res.stderr[-2000:]
+            message = sock.recv(4096).decode()
+        finally:
+            sock.close()
+    lines = res.stderr.splitlines()
+    opening = next(i for i, l in enumerate(lines) if l.startswith("busmap log: opening virtual"))
+    listening = next(i for i, l in enumerate(lines)
+                     if l.startswith("busmap log: listening on virtual ready-test -> "))
+    assert opening < listening
+    assert message.startswith("READY=1\nSTATUS=busmap log: listening on virtual ready-test")

@@ -105,3 +105,23 @@ def test_bad_stage_json_is_an_input_error(tmp_path):
     (tmp_path / "torque" / "torque.json").write_text("[1, 2")
     with pytest.raises(InputError, match="torque.json"):
         build_report(tmp_path, Settings.load(ROOT / "pipeline.toml"))
+
+
+def test_a_folder_made_stage_by_stage_names_its_recording(tmp_path):
+    """`make maps` runs the stages one by one and writes no run log: the header names the
+    recording decode read, and the table has no column it cannot fill."""
+    from identification.maps import build_maps
+    from identification.report import build_report
+
+    settings = Settings.load(ROOT / "pipeline.toml")
+    out = make_run_folder(tmp_path / "run")
+    (out / "decoded").mkdir()
+    (out / "decoded" / "summary.json").write_text(json.dumps(
+        {"frames": 10, "seconds": 0.1, "input": {"path": "recordings/bus7.mcap",
+                                                 "format": "mcap"}}))
+    build_maps(out, settings)
+    run = build_report(out, settings)
+    page = (out / "report.html").read_text()
+    assert run["recording"] == "recordings/bus7.mcap"
+    assert "recording <b>recordings/bus7.mcap</b>" in page and "recording <b>?</b>" not in page
+    assert "stage time s" in page and "wall time s" not in page

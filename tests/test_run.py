@@ -150,3 +150,25 @@ def test_settings_stamp_changes_only_with_its_sections(tmp_path):
     other["identification"]["maps"]["lookup_torque_points"] = 7
     assert write_stamp(Settings(other, settings.path), "maps", stamp)
     assert json.loads(stamp.read_text())["identification.maps"]["lookup_torque_points"] == 7
+
+
+def test_an_internal_error_exits_non_zero_and_names_the_stage(tmp_path, monkeypatch, capsys):
+    """A bug in a stage (here points, made to raise) does not stop the run, but `busmap run`
+    exits 3 and names the stage: a data problem is a not_identified, never this."""
+    import identification.points_cli as points_cli
+    from acquisition.cli import main
+
+    def broken(args):
+        raise ZeroDivisionError("a planted bug")
+
+    monkeypatch.setattr(points_cli, "run", broken)
+    sample = Path(__file__).resolve().parents[1] / "recordings" / "sample" / "recording.mcap"
+    code = main(["run", str(sample), "-o", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 3, err[-2000:]
+    assert "internal error in points" in err
+    log = json.loads((tmp_path / "out" / "run_log.json").read_text())
+    points = next(s for s in log["stages"] if s["stage"] == "points")
+    assert points["internal"] and "ZeroDivisionError" in points["error"]
+    assert (tmp_path / "out" / "report.html").is_file()  # the other stages ran
+    assert "ZeroDivisionError: a planted bug" in (tmp_path / "out" / "logs" / "points.txt").read_text()

@@ -292,6 +292,15 @@ def test_busmap_log_records_what_candump_records(vcan_run, phase):
 
 
 @pytest.mark.vcan
+def test_busmap_log_listens_when_it_says_so(vcan_run):
+    """The scenarios start the traffic on the loggers' "listening on" line, with no sleep
+    (acquisition/live_commands.py): at that line the kernel already lists every logger's
+    socket, and the round trip above finds every frame recorded."""
+    res, _ = _roundtrip(vcan_run)
+    assert res["receivers_at_ready"] is not None and res["receivers_at_ready"] >= res["loggers"], res
+
+
+@pytest.mark.vcan
 def test_busmap_log_stops_cleanly_on_sigterm(vcan_run):
     """The main logger, after the round trip, the crash traffic, the load and the flood."""
     res = vcan_run.scenario("load")

@@ -12,9 +12,11 @@ kernel's clock, counts, error if any) and the captures under ``DIR/NAME/``. The 
 can-utils: ``cansend``, ``candump -L``, ``cangen``, ``canplayer``. Every time below is
 ``time.time()`` (CLOCK_REALTIME), the clock SocketCAN's receive timestamps are on.
 
-Readiness: a process is "listening" once the kernel lists one more CAN receiver on the
-device (``/proc/net/can/rcvlist_*``); from then on the kernel queues its frames even if
-the process has not read yet.
+Readiness: a peer (candump) is "listening" once the kernel lists one more CAN receiver on
+the device (``/proc/net/can/rcvlist_*``); from then on the kernel queues its frames even if
+the process has not read yet. ``busmap log`` is taken at its word: the traffic starts as
+soon as it prints ``busmap log: listening on``, with no sleep, and the kernel's count at
+that moment is recorded (it must already hold the logger's sockets).
 """
 from __future__ import annotations
 
@@ -39,8 +41,8 @@ BUSMAP = str(Path(sys.executable).with_name("busmap"))
 #: Seconds a busmap process may take from start to a bound socket (the VM's emulated CPU
 #: needs ~15-20 s to import python-can; natively it is ~1 s).
 START_TIMEOUT_S = 180.0
-#: After the socket is bound, before traffic: time for the logger to enter its read loop.
-SETTLE_S = 2.0
+#: The line ``busmap log`` prints once every bus is open and read (acquisition/live_commands.py).
+READY_LINE = "busmap log: listening on "
 #: After the last frame, before stopping the logger: more than its 1 s flush interval.
 DRAIN_S = 2.0
 
@@ -81,17 +83,30 @@ def receivers(dev: str) -> int:
     return count
 
 
-def wait_receivers(dev: str, at_least: int, procs: list, timeout_s: float = START_TIMEOUT_S) -> float:
-    """Wait until ``dev`` has ``at_least`` receivers; seconds waited. Raises if a process died."""
+def wait_until(done, procs: list, what: str, timeout_s: float = START_TIMEOUT_S) -> float:
+    """Poll ``done()`` until it is true; seconds waited. Raises if a process died first or
+    after ``timeout_s``."""
     start = time.monotonic()
-    while receivers(dev) < at_least:
+    while not done():
         for p in procs:
             if p.poll() is not None:
-                raise RuntimeError(f"{p.args[0]} exited with {p.returncode} before listening on {dev}")
+                raise RuntimeError(f"{p.args[0]} exited with {p.returncode} before {what}")
         if time.monotonic() - start > timeout_s:
-            raise RuntimeError(f"no new receiver on {dev} after {timeout_s:.0f} s")
+            raise RuntimeError(f"not {what} after {timeout_s:.0f} s")
         time.sleep(0.05)
     return time.monotonic() - start
+
+
+def wait_ready_lines(consoles: list[Path], procs: list, timeout_s: float = START_TIMEOUT_S) -> float:
+    """Wait until every console holds :data:`READY_LINE`; seconds waited."""
+    said = lambda: all(c.exists() and READY_LINE in c.read_text(errors="replace")  # noqa: E731
+                       for c in consoles)
+    return wait_until(said, procs, "saying it listens", timeout_s)
+
+
+def wait_receivers(dev: str, at_least: int, procs: list, timeout_s: float = START_TIMEOUT_S) -> float:
+    """Wait until ``dev`` has ``at_least`` receivers; seconds waited. Raises if a process died."""
+    return wait_until(lambda: receivers(dev) >= at_least, procs, f"listening on {dev}", timeout_s)
 
 
 # --- processes -----------------------------------------------------------------------------
@@ -201,6 +216,7 @@ class Loggers:
         self.procs: dict = {}
         self.error: str | None = None
         self.start_s: float | None = None
+        self.receivers_at_ready: int | None = None
 
     def start(self) -> None:
         log("starting busmap log x3")
@@ -208,9 +224,11 @@ class Loggers:
         try:
             for name in self.NAMES:
                 self.procs[name] = start_logger(self.out, f"loggers/{name}")
-            self.start_s = wait_receivers("vcan0", before + len(self.NAMES), list(self.procs.values()))
-            log(f"busmap log x3 listening after {self.start_s:.1f} s")
-            time.sleep(SETTLE_S)
+            consoles = [self.out / f"loggers/{name}.console" for name in self.NAMES]
+            self.start_s = wait_ready_lines(consoles, list(self.procs.values()))
+            self.receivers_at_ready = receivers("vcan0") - before  # no sleep: traffic next
+            log(f"busmap log x3 said listening after {self.start_s:.1f} s "
+                f"({self.receivers_at_ready} new receivers on vcan0)")
         except Exception as exc:  # the scenarios without a logger still run
             self.error = f"{type(exc).__name__}: {exc}"
             log(f"busmap log did not start: {self.error}")
@@ -255,7 +273,9 @@ def scenario_roundtrip(out: Path, inputs: Path, mode: str, loggers: Loggers) -> 
     """canplayer (a known file) and cangen (random 29- and 11-bit frames) send; candump
     records each phase, ``busmap log`` all of them."""
     loggers.require()
-    return phases(out / "roundtrip", {"logger_start_s": loggers.start_s}, [
+    return phases(out / "roundtrip", {"logger_start_s": loggers.start_s,
+                                      "receivers_at_ready": loggers.receivers_at_ready,
+                                      "loggers": len(loggers.NAMES)}, [
         ("canplayer", ["canplayer", "-I", str(inputs / "truth.log")]),
         ("cangen", ["cangen", "vcan0", "-g", "2", "-n", "400", "-e"]),
         ("cangen_std", ["cangen", "vcan0", "-g", "2", "-n", "200", "-L", "r"]),
