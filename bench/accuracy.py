@@ -47,10 +47,10 @@ def known_by_speed_nm(trace: pl.DataFrame, settings: Settings) -> Callable:
     known = trace["aux_known_torque_nm"].to_numpy()
     width = float(settings.get("identification.align.friction.bin_rpm"))
     running = n >= float(settings.get("identification.points.min_engine_speed_rpm"))
-    k = np.floor(n[running] / width).astype(int)
-    bins = np.unique(k)
-    centres = np.array([n[running][k == b].mean() for b in bins])
-    means = np.array([known[running][k == b].mean() for b in bins])
+    _, k = np.unique(np.floor(n[running] / width), return_inverse=True)
+    count = np.bincount(k)
+    centres = np.bincount(k, n[running]) / count
+    means = np.bincount(k, known[running]) / count
     return lambda speed: np.interp(speed, centres, means)
 
 

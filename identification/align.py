@@ -85,7 +85,8 @@ COLUMNS = [
     "time_s", "engine_speed_rpm", "actual_torque_pct", "friction_torque_pct",
     "parasitic_loss_pct", "reference_torque_nm", "engine_indicated_torque_nm",
     "engine_brake_torque_nm", "engine_parasitic_torque_nm", "engine_map_torque_nm",
-    "engine_net_torque_nm", "engine_known_auxiliary_torque_nm", "engine_friction_torque_nm", "engine_friction_raw_torque_nm", "engine_power_kw", "fuel_rate_raw_g_per_h",
+    "engine_net_torque_nm", "engine_known_auxiliary_torque_nm", "engine_friction_torque_nm",
+    "engine_friction_raw_torque_nm", "engine_power_kw", "fuel_rate_raw_g_per_h",
     "fuel_rate_g_per_h", "input_shaft_speed_rpm", "output_shaft_speed_rpm",
     "converter_speed_ratio", "gearbox_ratio", "current_gear", "selected_gear",
     "lockup_engaged", "shift_in_process", "driveline_engaged", "vehicle_speed_m_per_s",
@@ -610,20 +611,12 @@ def with_friction_curve(table: pl.DataFrame, align_cfg: dict) -> tuple[pl.DataFr
     curve = FrictionCurve(friction_cfg["degree"], friction_cfg["min_samples"])
     if np.isfinite(col("reference_torque_nm")).any():
         curve.fit(friction_bins(speed, raw, friction_cfg["bin_rpm"]))
-    friction_nm = raw
-    if curve.coef_ is not None:
-        friction_nm = np.where(np.isfinite(col("friction_torque_pct")), curve.predict(speed), np.nan)
-    indicated = col("engine_indicated_torque_nm")
-    ref = col("reference_torque_nm")
-    counted = counted_torque_nm(speed, raw, col("friction_torque_pct"), col("parasitic_loss_pct"),
-                                ref, curve, known_window_rows(align_cfg))
+    torques = engine_torques(col("engine_indicated_torque_nm"), speed, raw,
+                             col("friction_torque_pct"), col("parasitic_loss_pct"),
+                             col("reference_torque_nm"), curve, known_window_rows(align_cfg))
     return table.with_columns(
-        pl.Series("engine_map_torque_nm", indicated - friction_nm, dtype=pl.Float64).fill_nan(None),
-        pl.Series("engine_net_torque_nm", indicated - counted, dtype=pl.Float64).fill_nan(None),
-        pl.Series("engine_known_auxiliary_torque_nm", counted - friction_nm,
-                  dtype=pl.Float64).fill_nan(None),
-        pl.Series("engine_friction_torque_nm", friction_nm, dtype=pl.Float64).fill_nan(None)
-    ), curve.summary()
+        [pl.Series(name, values, dtype=pl.Float64).fill_nan(None)
+         for name, values in torques.items()]), curve.summary()
 
 
 def reference_torque(ec1: pl.DataFrame | None, cfg: dict) -> tuple[dict, dict | None]:
@@ -721,32 +714,47 @@ def reported_friction_nm(cols: dict[str, np.ndarray], ref_nm: float | None) -> n
     return (fric - para) * (ref_nm if ref_nm else np.nan) / 100.0
 
 
-def counted_torque_nm(speed_rpm: np.ndarray, reported_nm: np.ndarray,
+def counted_torque_nm(friction_nm: np.ndarray, reported_nm: np.ndarray,
                       friction_pct: np.ndarray, parasitic_pct: np.ndarray, ref_nm,
-                      curve: FrictionCurve | None, known_window: int) -> np.ndarray:
-    """What SPN 514 counts at each sample, N m: the bare engine's friction plus the
-    auxiliaries the engine controller knows of (J1939-71), its 1 % steps smoothed. Where
-    SPN 2978 is sent: the friction curve T_f(n) plus SPN 2978 × SPN 544. Without SPN 2978 the
-    known auxiliaries are inside SPN 514, and they switch in time (an A/C clutch, the
-    alternator's electrical load), which a curve over speed cannot follow: there T_f(n) plus
-    the centred mean over ``known_window`` samples of the sample's own difference to it, i.e.
-    SPN 514 as sent, averaged over that window (measured on random buses: the steady points'
-    net torque 6-9 N m RMS off the truth, against 30-42 N m with the curve alone).
-    ``reported_nm``: (SPN 514 − SPN 2978) × SPN 544, SPN 2978 taken as 0 where absent
-    (:func:`reported_friction_nm`). NaN where SPN 514 is."""
-    reported = np.asarray(reported_nm, float)
+                      known_window: int) -> np.ndarray:
+    """What SPN 514 counts at each sample, N m: the bare engine's friction ``friction_nm``
+    (the friction curve T_f(n), :class:`FrictionCurve`, which spares SPN 514's 1 % steps)
+    plus the auxiliaries the engine controller knows of (J1939-71). Where SPN 2978 is sent
+    those are SPN 2978 × SPN 544. Without SPN 2978 they are inside SPN 514, and they switch
+    in time (an A/C clutch, the alternator's electrical load), which a curve over speed
+    cannot follow: there the centred mean over ``known_window`` samples of the sample's own
+    difference to the curve, i.e. SPN 514 as sent, averaged over that window (measured on
+    random buses: the steady points' net torque 6-9 N m RMS off the truth, against 30-42 N m
+    with the curve alone). ``reported_nm``: (SPN 514 − SPN 2978) × SPN 544, SPN 2978 taken as
+    0 where absent (:func:`reported_friction_nm`). NaN where SPN 514 is."""
     para = np.asarray(parasitic_pct, float)
     without_2978 = np.isfinite(friction_pct) & ~np.isfinite(para)
-    if curve is None or curve.coef_ is None:
-        fitted = reported
-    else:
-        fitted = np.where(np.isfinite(friction_pct), curve.predict(speed_rpm), np.nan)
     ref = np.nan if ref_nm is None else np.asarray(ref_nm, float)
     known = np.where(without_2978, 0.0, para * ref / 100.0)
-    if without_2978.any() and fitted is not reported:
-        deviation = centred_mean(np.where(without_2978, reported - fitted, np.nan), known_window)
+    if without_2978.any():
+        deviation = centred_mean(np.where(without_2978, np.asarray(reported_nm, float)
+                                          - friction_nm, np.nan), known_window)
         known = np.where(without_2978 & np.isfinite(deviation), deviation, known)
-    return fitted + known
+    return friction_nm + known
+
+
+def engine_torques(indicated_nm: np.ndarray, speed_rpm: np.ndarray, reported_nm: np.ndarray,
+                   friction_pct: np.ndarray, parasitic_pct: np.ndarray, ref_nm,
+                   curve: FrictionCurve | None, known_window: int) -> dict[str, np.ndarray]:
+    """The torques that the friction curve makes, N m: ``engine_friction_torque_nm`` (T_f(n)
+    where SPN 514 is sent; without a fitted curve the samples' own SPN 514 − SPN 2978),
+    ``engine_map_torque_nm`` (indicated − T_f), ``engine_net_torque_nm`` (indicated − what
+    SPN 514 counts, :func:`counted_torque_nm`) and ``engine_known_auxiliary_torque_nm``
+    (their difference: the known auxiliaries the map axis does not hold)."""
+    friction = np.asarray(reported_nm, float)
+    if curve is not None and curve.coef_ is not None:
+        friction = np.where(np.isfinite(friction_pct), curve.predict(speed_rpm), np.nan)
+    counted = counted_torque_nm(friction, reported_nm, friction_pct, parasitic_pct, ref_nm,
+                                known_window)
+    return {"engine_map_torque_nm": indicated_nm - friction,
+            "engine_net_torque_nm": indicated_nm - counted,
+            "engine_known_auxiliary_torque_nm": counted - friction,
+            "engine_friction_torque_nm": friction}
 
 
 def derive(cols: dict[str, np.ndarray], ref_nm: float | None, cfg: dict, assumed: dict,
@@ -760,21 +768,14 @@ def derive(cols: dict[str, np.ndarray], ref_nm: float | None, cfg: dict, assumed
     act, fric = cols["actual_torque_pct"], cols["friction_torque_pct"]
     para = np.where(np.isfinite(fric) & ~np.isfinite(cols["parasitic_loss_pct"]), 0.0,
                     cols["parasitic_loss_pct"])
-    friction_nm = reported_friction_nm(cols, ref_nm)
-    out_raw = friction_nm
-    if friction is not None and friction.coef_ is not None:
-        friction_nm = np.where(np.isfinite(fric), friction.predict(cols["engine_speed_rpm"]), np.nan)
-    counted = counted_torque_nm(cols["engine_speed_rpm"], out_raw, fric, cols["parasitic_loss_pct"],
-                                ref_nm, friction, known_window_rows(cfg))
+    out_raw = reported_friction_nm(cols, ref_nm)
     indicated = act * ref / 100.0
     out = {"reference_torque_nm": ref,
            "engine_indicated_torque_nm": indicated,
            "engine_brake_torque_nm": (act - fric) * ref / 100.0,
            "engine_parasitic_torque_nm": para * ref / 100.0,
-           "engine_map_torque_nm": indicated - friction_nm,
-           "engine_net_torque_nm": indicated - counted,
-           "engine_known_auxiliary_torque_nm": counted - friction_nm,
-           "engine_friction_torque_nm": friction_nm,
+           **engine_torques(indicated, cols["engine_speed_rpm"], out_raw, fric,
+                            cols["parasitic_loss_pct"], ref_nm, friction, known_window_rows(cfg)),
            "engine_friction_raw_torque_nm": out_raw}
     omega = cols["engine_speed_rpm"] * 2 * math.pi / 60
     out["engine_power_kw"] = out["engine_brake_torque_nm"] * omega / 1000.0

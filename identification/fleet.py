@@ -861,11 +861,10 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
             entries[rel] = dict(old)
         else:
             to_scan.append(f)
-    scans = client.gather(client.map(scan_file, [str(f.resolve()) for f in to_scan],
-                                     [vehicle_from_path(root, f) for f in to_scan],
-                                     pure=False, retries=int(cfg["retries"]))) if to_scan else []
-    _count_wire(wire, "scan", [(str(f.resolve()), vehicle_from_path(root, f)) for f in to_scan],
-                scans)
+    scan_args = [(str(f.resolve()), vehicle_from_path(root, f)) for f in to_scan]
+    scans = client.gather(client.map(scan_file, *zip(*scan_args), pure=False,
+                                     retries=int(cfg["retries"]))) if to_scan else []
+    _count_wire(wire, "scan", scan_args, scans)
     for f, res in zip(to_scan, scans):
         entries[str(f.relative_to(root))] = res
     for rel, r in entries.items():

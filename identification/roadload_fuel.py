@@ -56,14 +56,13 @@ def recorded_cycle(df, grade: np.ndarray, stop_speed: float, extra_channels: dic
     ω; without SPN 2978 the known auxiliaries' deviation from their mean, align's
     ``engine_known_auxiliary_torque_nm``) as ``parasitic_power_w``
     (and ``extra_channels``, arrays per sample)."""
+    from identification.align import known_auxiliary_column
     from simulation.cycles import Cycle
 
     t = col(df, "time_s")
     v = np.nan_to_num(col(df, "vehicle_speed_m_per_s"), nan=0.0)
     v = np.where(v < stop_speed, 0.0, v)
     omega = col(df, "engine_speed_rpm") * 2 * np.pi / 60
-    from identification.align import known_auxiliary_column
-
     parasitic = col(df, known_auxiliary_column(df.columns)) * omega
     channels = {"parasitic_power_w": parasitic} if np.isfinite(parasitic).any() else {}
     channels.update(extra_channels or {})

@@ -249,6 +249,14 @@ def _channel(channels, name: str, like: np.ndarray) -> np.ndarray:
     return np.broadcast_to(np.asarray(channels[name], float), np.shape(like))
 
 
+def _fan_on_default(channels, default_engaged_share, engage_channel, speed_channel) -> bool:
+    """Whether the fan runs on its fitted default share: it has one and the cycle lacks a
+    channel the fan reads (a SORT cycle)."""
+    have = lambda c: c is None or (channels is not None and c in channels)  # noqa: E731
+    return default_engaged_share is not None and not (have(engage_channel)
+                                                      and have(speed_channel))
+
+
 def fan_cubic_power_w(engine_speed_rpm, channels=None, *, power_w, n0_rpm, engage_channel=None,
                       on_above=0.5, speed_channel=None, default_engaged_share=None,
                       default_speed_ratio=None) -> np.ndarray:
@@ -261,8 +269,7 @@ def fan_cubic_power_w(engine_speed_rpm, channels=None, *, power_w, n0_rpm, engag
     ``default_engaged_share`` × P0 (r n / n0)³ with r = ``default_speed_ratio`` (fan / engine
     speed while engaged, on the drive it was fitted to; 1 without it). W."""
     n = np.asarray(engine_speed_rpm, float)
-    have = lambda c: c is None or (channels is not None and c in channels)  # noqa: E731
-    if default_engaged_share is not None and not (have(engage_channel) and have(speed_channel)):
+    if _fan_on_default(channels, default_engaged_share, engage_channel, speed_channel):
         ratio = 1.0 if default_speed_ratio is None else float(default_speed_ratio)
         power = float(power_w) * (ratio * np.maximum(n, 0.0) / float(n0_rpm)) ** 3
         return np.where(_running(n), float(default_engaged_share) * power, 0.0)
@@ -519,10 +526,9 @@ def fan_cubic_stepper(channels, **params) -> Callable[[int, float], float]:
     """:func:`fan_cubic_power_w` per step: the engaged share (and the fan speed, when measured)
     from the cycle once; driven by the engine, the power scales with n³."""
     speed_channel = params.get("speed_channel")
-    have = lambda c: c is None or c in channels  # noqa: E731
-    default = params.get("default_engaged_share") is not None and not (
-        have(params.get("engage_channel")) and have(speed_channel))
-    if speed_channel is not None and not default:
+    if speed_channel is not None and not _fan_on_default(
+            channels, params.get("default_engaged_share"), params.get("engage_channel"),
+            speed_channel):
         return running_only_stepper(fan_cubic_power_w)(channels, **params)
     n_ref = max(float(params["n0_rpm"]), _N_RUNNING)
     return _scaled_stepper(_over_cycle(fan_cubic_power_w, channels, params, n_ref),

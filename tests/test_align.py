@@ -362,7 +362,7 @@ def test_net_torque_follows_known_auxiliaries_that_switch(sends_2978):
     para_pct = np.round(known / ref * 100.0) if sends_2978 else np.full(t.size, np.nan)
     reported = (fric_pct - np.nan_to_num(para_pct)) * ref / 100.0
     curve = FrictionCurve(2, 10).fit(friction_bins(n, reported, 50.0))
-    counted = counted_torque_nm(n, reported, fric_pct, para_pct, ref, curve, 11)
+    counted = counted_torque_nm(curve.predict(n), reported, fric_pct, para_pct, ref, 11)
     rms = lambda x: float(np.sqrt(np.mean(x ** 2)))  # noqa: E731
     assert rms(counted - friction - known) < 0.5 * ref / 100.0
     if not sends_2978:
