@@ -12,6 +12,10 @@ from importlib.metadata import entry_points
 
 from acquisition import __version__
 from acquisition.errors import BusmapError
+from acquisition.threads import limit_blas_threads
+
+# Before any command module imports numpy (acquisition/threads.py says why).
+limit_blas_threads()
 
 
 def build_parser() -> argparse.ArgumentParser:

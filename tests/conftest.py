@@ -5,7 +5,14 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import pytest
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from acquisition.threads import limit_blas_threads  # noqa: E402
+
+# As the command line does, and for the same reason (acquisition/threads.py): the tests run
+# two workers on two cores, each with busmap subprocesses beside it.
+limit_blas_threads()
+
+import pytest  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "vm"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
