@@ -119,17 +119,30 @@ def _stage(run: Path, name: str) -> dict:
     return json.loads((Path(run) / name / f"{name}.json").read_text())["identified"]
 
 
+def map_axis_offset_nm(truth: Path) -> Callable:
+    """What busmap's map axis lacks of the truth's bare-engine torque at each speed, N m:
+    on a bus without SPN 2978 the known auxiliaries' mean (:func:`known_by_speed_nm`), which
+    SPN 514's friction curve holds and so every curve on that axis (the fuel map, the full
+    load, the motoring curve) is net of; else nothing."""
+    truth = Path(truth)
+    if not spn514_counts_known_auxiliaries(truth):
+        return np.zeros_like
+    return known_by_speed_nm(pl.read_parquet(truth / "truth_trace.parquet"), Settings.load(SHIPPED))
+
+
 def curves_accuracy(run: Path, truth: Path) -> dict:
     """Full-load curve (largest |relative error| where the data support it) and motoring
-    curve (largest |error| N m where supported) of torque/torque.json against truth.vfld."""
+    curve (largest |error| N m where supported) of torque/torque.json against truth.vfld,
+    both on busmap's map axis as the fuel map is (:func:`map_axis_offset_nm`)."""
     ident, vfld = _stage(run, "torque"), read_vfld(Path(truth) / "truth.vfld")
+    offset = map_axis_offset_nm(truth)
     out = {}
     for key, true_col, rel in (("full_load", vfld.full_load_torque_nm, True),
                                ("motoring", vfld.motoring_torque_nm, False)):
         c = ident[key]
         n, t, ex = (np.array(c[k], float) for k in ("speed_rpm", "torque_nm", "extrapolated"))
         n, t = n[~ex.astype(bool)], t[~ex.astype(bool)]
-        true = np.interp(n, vfld.speed_rpm, true_col)
+        true = np.interp(n, vfld.speed_rpm, true_col) - offset(n)
         err = np.abs(t / true - 1) * 100 if rel else np.abs(t - true)
         out[key] = {"supported_rpm": c["supported_rpm"], "points": int(len(n)),
                     ("max_abs_pct" if rel else "max_abs_nm"):

@@ -264,12 +264,14 @@ def synth_recipe(name: str, *synth_args, stages: tuple[str, ...] = (), run: str 
     return recipe(name, *commands, files=files)
 
 
-def drive40(bus: str) -> Recipe:
+def drive40(bus: str, omit: str = "") -> Recipe:
     """A shipped truth bus on 40 minutes of the city route, seed 11, the bus file's own
-    ``known``: decoded, aligned, torque and driveline stages (tests/test_torque.py,
-    tests/test_driveline.py)."""
-    return synth_recipe(f"drive40-{bus}", "--minutes", 40, "--seed", 11, "--bus", bus_file(bus),
-                        stages=("decode", "align", "torque", "driveline"))
+    ``known`` (and ``busmap synth --omit OMIT``): decoded, aligned, torque and driveline
+    stages (tests/test_torque.py, tests/test_driveline.py)."""
+    extra = ("--omit", omit) if omit else ()
+    stages = ("decode", "align", "torque") if omit else ("decode", "align", "torque", "driveline")
+    return synth_recipe(f"drive40-{bus}" + (f"-no-{omit}" if omit else ""), "--minutes", 40,
+                        "--seed", 11, "--bus", bus_file(bus), *extra, stages=stages)
 
 
 def known_all40(bus: str) -> Recipe:

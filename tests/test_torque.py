@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import polars as pl
@@ -15,7 +16,13 @@ import runcache
 from simulation.maps import read_vfld
 
 REPO = Path(__file__).resolve().parents[1]
-BUSES = ["city12", "artic18"]
+sys.path.insert(0, str(REPO))
+
+from bench.accuracy import SPN2978, map_axis_offset_nm  # noqa: E402
+
+#: The shipped truth buses, and artic18 without SPN 2978: its SPN 514 counts the known
+#: auxiliaries, whose mean at each speed the friction curve then holds (the map axis).
+BUSES = ["city12", "artic18", "artic18-no2978"]
 TRUCK_LOG = REPO.parent / "shared" / "data" / "real" / "csu-truck-normal.log"
 
 
@@ -28,8 +35,19 @@ def busmap(*args) -> subprocess.CompletedProcess:
 def run(request, run_cache):
     """40 minutes of the city route, seed 11 → decode → align → torque (tests/runcache.py,
     shared with tests/test_driveline.py)."""
-    folder = run_cache.get(runcache.drive40(request.param))
-    return folder, read_vfld(folder / "truth.vfld"), json.loads((folder / "torque" / "torque.json").read_text())
+    bus, _, variant = request.param.partition("-")
+    folder = run_cache.get(runcache.drive40(bus, SPN2978 if variant == "no2978" else ""))
+    return folder, on_map_axis(folder), json.loads((folder / "torque" / "torque.json").read_text())
+
+
+def on_map_axis(folder: Path):
+    """truth.vfld's curves on busmap's map axis: less the known auxiliaries' mean at each
+    speed where SPN 2978 is not sent (bench/accuracy.py map_axis_offset_nm), else as written."""
+    vfld = read_vfld(folder / "truth.vfld")
+    offset = map_axis_offset_nm(folder)(vfld.speed_rpm)
+    return SimpleNamespace(speed_rpm=vfld.speed_rpm,
+                           full_load_torque_nm=vfld.full_load_torque_nm - offset,
+                           motoring_torque_nm=vfld.motoring_torque_nm - offset)
 
 
 def test_common_keys_and_plot(run):
