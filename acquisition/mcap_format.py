@@ -34,8 +34,10 @@ bitrates, vehicle, busmap version and DBC were used.
 
 Reading never loads a whole file: the reader streams records (it does not need the
 summary section, which a crashed logger never wrote), stops quietly where a file was cut
-off and says so in a :class:`ReadReport`. :func:`recover` rewrites such a file with its
-summary and index.
+off and says so in a :class:`ReadReport`. A Chunk record cut in its compressed data still
+gives back the records a streaming zstd / lz4 decompressor can decode from the bytes
+before the cut (:class:`Salvage`: what was saved, what was lost). :func:`recover` rewrites
+such a file with its summary and index.
 """
 from __future__ import annotations
 
@@ -80,6 +82,9 @@ _FIXED_BYTES = 14
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 _OP_LEN = struct.Struct("<BQ")
 _MSG_HEAD = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
+#: Chunk record fields before its compression string (MCAP spec, Chunk op 0x06):
+#: message_start_time, message_end_time, uncompressed_size, uncompressed_crc
+_CHUNK_HEAD = struct.Struct("<QQQI")
 #: frames per batch yielded by the reader (messages are merged up to about this many)
 READ_BATCH_FRAMES = 1 << 18
 
@@ -406,7 +411,9 @@ class ReadReport:
     ``truncated_files`` ended early (a logger that did not close it): everything up to the
     cut was read; ``bytes_unread[file]`` bytes of a partial record after it were not, and
     ``lost[file]`` says what they were. ``ignored_messages[file]`` counts messages of
-    channels that are not busmap frames (e.g. other sensors).
+    channels that are not busmap frames (e.g. other sensors). ``salvaged[file]`` says what
+    came back from a chunk cut in its compressed data (:class:`Salvage`); those frames are
+    in ``frames`` and ``batches`` too.
     """
 
     files: list[str] = field(default_factory=list)
@@ -418,12 +425,69 @@ class ReadReport:
     lost: dict[str, str] = field(default_factory=dict)
     ignored_messages: dict[str, int] = field(default_factory=dict)
     frames_per_file: dict[str, int] = field(default_factory=dict)
+    salvaged: dict[str, Salvage] = field(default_factory=dict)
 
     def _truncated(self, path: str, unread: int, note: str) -> None:
         if path not in self.truncated_files:
             self.truncated_files.append(path)
         self.bytes_unread[path] = unread
         self.lost[path] = note
+
+
+@dataclass
+class Salvage:
+    """What a file's last, cut Chunk record (MCAP spec, op 0x06) gave back.
+
+    The chunk header (times, uncompressed size and CRC, compression, length of the
+    compressed records) comes before the compressed bytes, so it survives a cut in them.
+    zstd and lz4 frames decode front to back block by block (RFC 8878 §3.1.1.2; LZ4 Frame
+    Format 1.6.x, "Data Blocks"), so a streaming decompressor gives the uncompressed prefix
+    of every whole block before the cut; the whole records in that prefix are read. The
+    chunk's CRC covers all of its uncompressed data and cannot be checked on a prefix.
+
+    ``messages``: whole MCAP messages saved (any channel); ``batches`` / ``frames``: busmap
+    batches among them and their frames. ``partial_message``: a message was cut in the
+    middle and is lost; ``partial_message_frames``: its frames, from its batch header when
+    the header was decoded (else ``None``: unknown). Records after it in the chunk
+    (``uncompressed_bytes_lost``) and any record after the chunk cannot be counted.
+    """
+
+    chunk_offset: int
+    compression: str
+    compressed_bytes: int
+    compressed_bytes_declared: int
+    uncompressed_bytes: int = 0
+    uncompressed_size: int = 0
+    messages: int = 0
+    batches: int = 0
+    frames: int = 0
+    partial_message: bool = False
+    partial_message_frames: int | None = None
+    crc_checked: bool = False
+    error: str = ""
+
+    @property
+    def uncompressed_bytes_lost(self) -> int:
+        return max(self.uncompressed_size - self.uncompressed_bytes, 0)
+
+    def as_dict(self) -> dict:
+        return {**{k: getattr(self, k) for k in self.__dataclass_fields__},
+                "uncompressed_bytes_lost": self.uncompressed_bytes_lost}
+
+    def text(self) -> str:
+        """One line for a terminal or a report."""
+        what = (f"salvaged {self.frames:,} frames in {self.batches:,} batches from the cut "
+                f"chunk at byte {self.chunk_offset} ({self.compression or 'uncompressed'}, "
+                f"{self.compressed_bytes:,} of {self.compressed_bytes_declared:,} bytes present, "
+                f"{self.uncompressed_bytes:,} of {self.uncompressed_size:,} decoded; its CRC "
+                f"cannot be checked)")
+        if self.partial_message:
+            n = self.partial_message_frames
+            what += (f"; lost: a batch cut in the middle ({n:,} frames)" if n is not None
+                     else "; lost: a message cut in the middle (frames unknown)")
+        if self.uncompressed_bytes_lost:
+            what += f", {self.uncompressed_bytes_lost:,} uncompressed bytes of the chunk"
+        return what + (f"; {self.error}" if self.error else "")
 
 
 def _at_eof(f) -> bool:
@@ -463,23 +527,74 @@ def _parse_record(opcode: int, buf: memoryview):
     return None
 
 
-def _chunk_records(data: bytes, path: str, offset: int) -> Iterator[tuple]:
+def _chunk_records(data: bytes, path: str, offset: int,
+                   salvage: Salvage | None = None) -> Iterator[tuple]:
     """Records inside a chunk; messages as ``("msg", channel_id, log_time, buf, off, size)``
-    so payloads are decoded in place, never copied."""
+    so payloads are decoded in place, never copied. With ``salvage`` (``data`` is the
+    decoded prefix of a cut chunk) a record cut at the end is counted there, not an error."""
     pos, end = 0, len(data)
     view = memoryview(data)
     while pos < end:
-        if pos + 9 > end:
-            raise InputError(f"MCAP chunk at byte {offset} ends inside a record", path=path)
+        whole = pos + 9 <= end and pos + 9 + _OP_LEN.unpack_from(data, pos)[1] <= end
+        if not whole:
+            if salvage is None:
+                raise InputError(f"MCAP chunk at byte {offset} ends inside a record", path=path)
+            _note_partial(data, pos, salvage)
+            return
         opcode, length = _OP_LEN.unpack_from(data, pos)
         body, pos = pos + 9, pos + 9 + length
-        if pos > end:
-            raise InputError(f"MCAP chunk at byte {offset} ends inside a record", path=path)
         if opcode == Opcode.MESSAGE:
+            if salvage is not None:
+                salvage.messages += 1
             channel_id, _, log_time, _ = _MSG_HEAD.unpack_from(data, body)
             yield ("msg", channel_id, log_time, data, body + 22, length - 22)
         elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
             yield ("rec", _parse_record(opcode, view[body:pos]))
+
+
+def _note_partial(data: bytes, pos: int, salvage: Salvage) -> None:
+    """A record cut at the end of a salvaged prefix: a message's frames are known when its
+    batch header made it (the count is in the header, so it needs no further bytes)."""
+    if data[pos] != Opcode.MESSAGE:
+        return
+    salvage.partial_message = True
+    head = pos + 9 + _MSG_HEAD.size
+    if head + HEADER_SIZE <= len(data) and data[head:head + 4] == PAYLOAD_MAGIC:
+        salvage.partial_message_frames = _HEADER.unpack_from(data, head)[3]
+
+
+def _decompress_prefix(compression: str, data: bytes, limit: int) -> bytes:
+    """The uncompressed prefix a streaming decompressor gets from the first bytes of a
+    chunk's compressed records (at most ``limit`` bytes, the chunk's declared size)."""
+    if compression == "zstd":
+        import zstandard
+        out = zstandard.ZstdDecompressor().decompressobj().decompress(data)
+    elif compression == "lz4":
+        import lz4.frame
+        out = lz4.frame.LZ4FrameDecompressor().decompress(data)
+    elif compression == "":
+        out = data
+    else:
+        raise ValueError(f"unsupported compression {compression!r}")
+    return out[:limit]
+
+
+def _cut_chunk(rest: bytes, offset: int) -> tuple[Salvage, bytes] | None:
+    """The header and present compressed bytes of a Chunk record cut at the end of the
+    file (``rest``: the file from the record's opcode on); None if the cut is in the header."""
+    head = 9 + _CHUNK_HEAD.size
+    if len(rest) < head + 4 or rest[0] != Opcode.CHUNK:
+        return None
+    _, _, uncompressed_size, _ = _CHUNK_HEAD.unpack_from(rest, 9)
+    (name_len,) = struct.unpack_from("<I", rest, head)
+    data_at = head + 4 + name_len + 8
+    if len(rest) < data_at:
+        return None
+    compression = rest[head + 4:head + 4 + name_len].decode("utf-8", "replace")
+    (declared,) = struct.unpack_from("<Q", rest, data_at - 8)
+    data = rest[data_at:data_at + declared]
+    return Salvage(offset, compression, len(data), declared,
+                   uncompressed_size=uncompressed_size), data
 
 
 class _FileScan:
@@ -490,6 +605,14 @@ class _FileScan:
         self.path, self.report = path, report
         self.validate_crcs, self.decompress = validate_crcs, decompress
         self.data_complete = False  # DataEnd seen: every message of the file was read
+        self.salvage: Salvage | None = None  # set while records of a cut chunk are yielded
+
+    def count_batch(self, n: int) -> None:
+        """A busmap batch of ``n`` frames was read (from a salvaged chunk or not)."""
+        self.report.batches += 1
+        if self.salvage is not None:
+            self.salvage.batches += 1
+            self.salvage.frames += n
 
     def records(self) -> Iterator[tuple]:
         """``("rec", record)`` and ``("msg", channel_id, log_time, buf, offset, size)``."""
@@ -520,6 +643,8 @@ class _FileScan:
                     raise InputError(f"corrupt MCAP record at byte {good_end}: {err}",
                                      path=self.path) from err
                 self._note_cut(f, good_end)
+                if self.decompress:
+                    yield from self._salvage(f, good_end)
                 return
             offset, good_end = good_end, f.tell()
             if isinstance(record, Chunk):
@@ -534,6 +659,26 @@ class _FileScan:
                 if isinstance(record, DataEnd):
                     self.data_complete = True
                 yield ("rec", record)
+
+    def _salvage(self, f, offset: int) -> Iterator[tuple]:
+        """The whole records of a Chunk record cut in its compressed data (see :class:`Salvage`)."""
+        f.seek(offset)
+        found = _cut_chunk(f.read(), offset)
+        if found is None:
+            return
+        salvage, data = found
+        self.report.salvaged[self.path] = salvage
+        try:
+            prefix = _decompress_prefix(salvage.compression, data, salvage.uncompressed_size)
+        except Exception as err:  # zstd / lz4 raise their own types on corrupt input
+            salvage.error = f"its compressed bytes do not decode: {err}"
+            return
+        salvage.uncompressed_bytes = len(prefix)
+        self.salvage = salvage
+        try:
+            yield from _chunk_records(prefix, self.path, offset, salvage)
+        finally:
+            self.salvage = None
 
     def _note_cut(self, f, good_end: int) -> None:
         size = f.seek(0, io.SEEK_END)
@@ -650,7 +795,7 @@ def _iter_pieces(path: str, report: ReadReport, bus_names: list[str], buses: set
             n, width, tmin, tmax = decode_header(buf, off, size, f"MCAP message {index}")
         except ValueError as err:
             raise InputError(f"{err} (channel {chans.channels[channel_id].topic})", path=path) from err
-        report.batches += 1
+        scan.count_batch(n)
         if bus is not None:
             yield _Piece(buf, off, n, width, tmin, tmax, bus)
     if ignored:
@@ -798,6 +943,7 @@ def summarize(source: str | os.PathLike) -> dict:
         "truncated_files": report.truncated_files,
         "bytes_unread": report.bytes_unread,
         "lost": report.lost,
+        "salvaged": {name: sv.as_dict() for name, sv in report.salvaged.items()},
         "ignored_messages": report.ignored_messages,
     }
 
@@ -821,7 +967,8 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike, *, compression: str 
     with open(dst, "wb") as out:
         writer = Writer(out, chunk_size=chunk_size, compression=_COMPRESSION[compression])
         writer.start(profile="", library=f"busmap/{__version__} recover")
-        for item in _FileScan(src, report).records():
+        scan = _FileScan(src, report)
+        for item in scan.records():
             if item[0] == "rec":
                 _copy_record(writer, item[1], chans, schema_map, channel_map)
                 continue
@@ -833,7 +980,7 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike, *, compression: str 
                 except ValueError as err:
                     raise InputError(str(err), path=src) from err
                 report.frames += n
-                report.batches += 1
+                scan.count_batch(n)
             else:
                 report.ignored_messages[src] = report.ignored_messages.get(src, 0) + 1
             payload = memoryview(buf)[off:off + size]

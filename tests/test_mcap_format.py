@@ -425,3 +425,120 @@ def test_can_logger_and_log_reader_through_entry_points(tmp_path):
         for m in messages:
             logger(m)
     assert_messages_equal(list(can.LogReader(str(path))), messages)
+
+
+# ----------------------------------------------------------------------------- salvage
+def chunk_layout(path) -> tuple[list[int], list[tuple[int, int, str, list[int]]]]:
+    """A whole file's layout by the official reader (mcap's make_reader and records): frames
+    of each busmap batch in file order, and per chunk (start, length, compression, where
+    each message record starts and ends in its CRC-checked uncompressed data)."""
+    import io as _io, struct as _struct, zlib as _zlib
+    import lz4.frame, zstandard
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        indexes = reader.get_summary().chunk_indexes
+        sizes = [int(np.frombuffer(m.data, "<u4", 1, 8)[0])
+                 for _, _, m in reader.iter_messages(log_time_order=False)]
+    blob = Path(path).read_bytes()
+    chunks = []
+    for index in indexes:
+        start, length = index.chunk_start_offset, index.chunk_length
+        chunk = Chunk.read(ReadDataStream(_io.BytesIO(blob[start + 9:start + length])))
+        data = {"zstd": zstandard.decompress, "lz4": lz4.frame.decompress,
+                "": bytes}[chunk.compression](chunk.data)
+        assert _zlib.crc32(data) == chunk.uncompressed_crc
+        pos, ends = 0, []
+        while pos < len(data):
+            op, size = _struct.unpack_from("<BQ", data, pos)
+            if op == 0x05:
+                ends.append((pos, pos + 9 + size))
+            pos += 9 + size
+        chunks.append((start, length, chunk.compression, ends))
+    return sizes, chunks
+
+
+def decodable_bytes(compression: str, data: bytes) -> int:
+    """Uncompressed bytes the first compressed bytes of a chunk decode to, worked out apart
+    from busmap's reader: zstd through its stream_reader; lz4 by counting the frame's whole
+    blocks (LZ4 Frame Format 1.6: a 7-byte header (+8 with content size), then blocks of a
+    4-byte size and data (+4 with block checksums); 64 KiB each at the default block size)."""
+    import io as _io
+    if compression == "":
+        return len(data)
+    if compression == "zstd":
+        import zstandard
+        return len(zstandard.ZstdDecompressor().stream_reader(_io.BytesIO(data)).read(1 << 30))
+    flg, bd = data[4], data[5]
+    assert (bd >> 4) & 7 == 4, "64 KiB blocks"
+    pos, whole, checksum = 7 + (8 if flg & 0x08 else 0), 0, 4 if flg & 0x10 else 0
+    while pos + 4 <= len(data):
+        size = int.from_bytes(data[pos:pos + 4], "little") & 0x7FFFFFFF
+        if size == 0 or pos + 4 + size + checksum > len(data):
+            break
+        whole += 1
+        pos += 4 + size + checksum
+    return whole * 65536
+
+
+def expected_salvage(blob: bytes, cut: int, sizes, chunks) -> tuple[int, int, bool, int | None]:
+    """(batches whole before the cut, of them in the cut chunk, whether a message was cut
+    in the middle, its frames if its batch header was decoded): chunks whole before the
+    cut, then the cut chunk's messages whose record ends within what its compressed bytes
+    before the cut decode to."""
+    done = 0
+    for start, length, compression, ends in chunks:
+        if start + length <= cut:
+            done += len(ends)
+            continue
+        head = start + 9 + 28  # opcode, length; start/end time, size, crc (MCAP spec, Chunk)
+        name_len = int.from_bytes(blob[head:head + 4], "little")
+        data_at = head + 4 + name_len + 8
+        if cut < data_at:
+            return done, 0, False, None
+        decoded = decodable_bytes(compression, blob[data_at:cut])
+        saved = sum(e <= decoded for _, e in ends)
+        if saved == len(ends) or ends[saved][0] >= decoded:
+            return done + saved, saved, False, None
+        header_end = ends[saved][0] + 9 + 22 + mf.HEADER_SIZE  # record, message, batch headers
+        return done + saved, saved, True, sizes[done + saved] if header_end <= decoded else None
+    return done, 0, False, None
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+@pytest.mark.parametrize("chunk_size", [24 * 1024, 4 * 1024 * 1024], ids=["chunks", "one_chunk"])
+def test_cut_file_gives_back_every_whole_batch_before_the_cut(tmp_path, compression, chunk_size):
+    """Cut at 10/50/90 % of its bytes, a file gives back exactly the batches whole before the
+    cut, a cut chunk's included as far as its compressed blocks before the cut decode; the
+    counts say how many frames were saved and how many the batch cut in the middle held."""
+    frames = random_frames(23, 64_000, ("can0", "can1"), fd=False)  # 1.4 MB: 11 zstd blocks
+    full = tmp_path / "full.mcap"
+    with mf.McapFrameWriter(full, compression=compression, chunk_size=chunk_size, batch_frames=500) as w:
+        w.write(frames)
+    whole = read_all(full)  # file order: batch by batch
+    sizes, chunks = chunk_layout(full)
+    assert (len(chunks) == 1) == (chunk_size == 4 * 1024 * 1024)
+    blob = full.read_bytes()
+    for share in (0.1, 0.5, 0.9):
+        path = tmp_path / f"cut_{share}.mcap"
+        path.write_bytes(blob[:int(len(blob) * share)])
+        batches, in_cut_chunk, partial, lost = expected_salvage(blob, int(len(blob) * share), sizes, chunks)
+        n = sum(sizes[:batches])
+        report = mf.ReadReport()
+        got = read_all(path, report=report)
+        assert report.truncated_files == [str(path)]
+        assert (report.batches, report.frames, len(got)) == (batches, n, n), share
+        for col in ("timestamp_ns", "arbitration_id", "flags", "length", "data", "bus"):
+            np.testing.assert_array_equal(getattr(got, col), getattr(whole, col)[:n], err_msg=col)
+        salvage = report.salvaged[str(path)]
+        assert (salvage.batches, salvage.frames) == (in_cut_chunk, sum(sizes[batches - in_cut_chunk:batches]))
+        assert (salvage.partial_message, salvage.partial_message_frames) == (partial, lost)
+        assert not salvage.crc_checked and "CRC cannot be checked" in salvage.text()
+        if lost is not None:
+            assert f"batch cut in the middle ({lost:,} frames)" in salvage.text()
+        if len(chunks) == 1:  # the issue's case: a file cut inside its one chunk
+            assert salvage.frames > 0, share
+        summary = mf.summarize(path)
+        assert summary["frames"] == n and summary["salvaged"][str(path)]["frames"] == salvage.frames
