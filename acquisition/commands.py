@@ -364,6 +364,8 @@ def run_info(args: argparse.Namespace) -> int:
     for name in summary.get("truncated_files", []):
         print(f"  cut off: {name}: {summary['lost'].get(name, '')} "
               f"({summary['bytes_unread'].get(name, 0):,} bytes unread)")
+        if name in summary.get("salvaged", {}):
+            print(f"    {summary['salvaged'][name]['text']}")
     for name, n in summary.get("ignored_messages", {}).items():
         print(f"  {name}: {n:,} messages of other channels ignored")
     for record, values in summary["metadata"].items():

@@ -225,7 +225,9 @@ def recover_command(subparsers) -> None:
     p = subparsers.add_parser(
         "recover", help="rewrite a recording cut off by a crash, with its index",
         description="Rewrite an MCAP recording that a crash or power cut left without its "
-                    "summary and index: every record up to the cut is kept.")
+                    "summary and index: every record up to the cut is kept, and the whole "
+                    "records of a chunk cut in its compressed data that a streaming "
+                    "decompressor can decode (saved and lost frames are printed).")
     p.add_argument("file", metavar="FILE", help="the cut-off recording")
     p.add_argument("-o", "--output", default=None, metavar="OUT.mcap",
                    help="where to write (default FILE with .recovered.mcap)")
@@ -245,6 +247,8 @@ def _run_recover(args) -> int:
     print(f"busmap recover: {report.frames:,} frames in {report.batches:,} batches -> {dst}",
           file=sys.stderr)
     print(f"  {src}: {state}", file=sys.stderr)
-    if str(src) in report.bytes_unread:
+    if str(src) in report.salvaged:  # what of the cut record came back, and what did not
+        print(f"  {report.salvaged[str(src)].text()}", file=sys.stderr)
+    elif str(src) in report.bytes_unread:
         print(f"  {report.bytes_unread[str(src)]:,} bytes after the cut could not be read", file=sys.stderr)
     return 0

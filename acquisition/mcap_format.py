@@ -472,7 +472,7 @@ class Salvage:
 
     def as_dict(self) -> dict:
         return {**{k: getattr(self, k) for k in self.__dataclass_fields__},
-                "uncompressed_bytes_lost": self.uncompressed_bytes_lost}
+                "uncompressed_bytes_lost": self.uncompressed_bytes_lost, "text": self.text()}
 
     def text(self) -> str:
         """One line for a terminal or a report."""

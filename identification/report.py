@@ -73,14 +73,21 @@ def stage_document(stage: str, inputs: list[str], settings: dict, status: str,
 
 
 def _decode_document(summary: dict) -> dict:
-    """decoded/summary.json in the common form (decode predates the contract)."""
+    """decoded/summary.json in the common form (decode predates the contract); a recording
+    cut off says what of its cut part was saved and what was lost."""
     messages = summary.get("messages") or {}
+    cut_off = (summary.get("input") or {}).get("cut_off") or {}
+    counts = {"messages": len(messages), **(summary.get("counts") or {})}
+    if cut_off:
+        counts.update(cut_off_files=len(cut_off),
+                      frames_salvaged=sum(c.get("frames_salvaged") or 0 for c in cut_off.values()),
+                      frames_known_lost=sum(c.get("frames_lost") or 0 for c in cut_off.values()))
     return {"stage": "decode", "status": "ok", "inputs": [summary.get("input", {}).get("path")],
             "identified": {k: v for k, v in summary.items()
                            if isinstance(v, (int, float, str)) and not isinstance(v, bool)},
-            "not_identified": [], "plots": [],
-            "counts": {"messages": len(messages), **(summary.get("counts") or {})},
-            "elapsed_s": summary.get("seconds")}
+            "not_identified": [{"what": f"the frames after the cut of {name}", "why": c.get("lost")}
+                               for name, c in cut_off.items()],
+            "plots": [], "counts": counts, "elapsed_s": summary.get("seconds")}
 
 
 def _decoded_input(out: Path) -> str | None:

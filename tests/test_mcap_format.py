@@ -542,3 +542,43 @@ def test_cut_file_gives_back_every_whole_batch_before_the_cut(tmp_path, compress
             assert salvage.frames > 0, share
         summary = mf.summarize(path)
         assert summary["frames"] == n and summary["salvaged"][str(path)]["frames"] == salvage.frames
+
+
+def test_recover_and_decode_say_what_a_cut_chunk_gave_back(tmp_path, capsys):
+    """A file cut in the middle of its one chunk: ``busmap recover`` writes a file the official
+    reader opens with every salvaged batch, and prints the saved and lost frames; decode's
+    summary.json and the run report carry the same counts."""
+    from acquisition import cli
+    from identification.report import _decode_document
+
+    frames = random_frames(29, 30_000, ("can0",), fd=False)
+    full = tmp_path / "full.mcap"
+    with mf.McapFrameWriter(full, compression="lz4", batch_frames=1000,
+                            metadata={"vehicle": "bus 4711"}) as w:
+        w.write(frames)
+    blob = full.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(blob[:len(blob) // 2])
+    report = mf.ReadReport()
+    saved = read_all(cut, report=report)
+    salvage = report.salvaged[str(cut)]
+    assert 0 < len(saved) == salvage.frames < len(frames) and salvage.partial_message_frames == 1000
+
+    fixed = tmp_path / "fixed.mcap"
+    assert cli.main(["recover", str(cut), "-o", str(fixed)]) == 0
+    err = capsys.readouterr().err
+    assert f"{len(saved):,} frames in {salvage.batches:,} batches" in err
+    assert f"salvaged {len(saved):,} frames" in err and "batch cut in the middle (1,000 frames)" in err
+    lib, _ = read_with_mcap_library(fixed)  # summary present, message count = batches
+    assert_same_frames(lib, frames.take(slice(0, len(saved))))
+    assert mf.read_metadata(fixed)["busmap.recording"]["vehicle"] == "bus 4711"
+
+    out = tmp_path / "decoded"
+    assert cli.main(["decode", str(cut), "-o", str(out), "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == len(saved)
+    cut_off = summary["input"]["cut_off"][str(cut)]
+    assert (cut_off["frames_salvaged"], cut_off["frames_lost"], cut_off["lost_exact"]) == (len(saved), 1000, False)
+    doc = _decode_document(summary)
+    assert doc["counts"]["frames_salvaged"] == len(saved) and doc["counts"]["frames_known_lost"] == 1000
+    assert doc["not_identified"][0]["what"] == f"the frames after the cut of {cut}"

@@ -194,6 +194,25 @@ def test_recovered_file(node, tmp_path, capsys):
     assert want["messages"]["/gps/nmea"] >= 5
 
 
+def test_file_cut_inside_its_one_chunk_recovered(node, tmp_path):
+    """A logger file cut in the middle of its only chunk: recover salvages the batches a
+    streaming decompressor decodes, and @mcap/core opens the result with them."""
+    frames = next(iter(read_frames(SAMPLE)))
+    cut = tmp_path / "cut.mcap"
+    with open(cut, "wb") as f:
+        w = McapFrameWriter(f, bitrates={"can0": 250_000}, batch_frames=1000)
+        w.write(frames.take(np.arange(40_000)))
+        w.flush()
+        w.abandon()
+    with open(cut, "r+b") as f:
+        f.truncate(cut.stat().st_size // 2)
+    fixed = tmp_path / "fixed.mcap"
+    assert cli.main(["recover", str(cut), "-o", str(fixed)]) == 0
+    result, = check(node, fixed)
+    want = assert_agrees(result, fixed)
+    assert 0 < want["frames"]["/can/can0"] == summarize(cut)["salvaged"][str(cut)]["frames"] < 40_000
+
+
 def test_decoded_export(node, decoded_export):
     out, again = decoded_export
     result, again_result = check(node, out, out.parent / "again.mcap")

@@ -32,6 +32,10 @@ class ImportReport:
     ``lines == frames + rejected + skipped`` for the text formats (``skipped``: blank lines and
     candump's error-frame explanation lines, which carry no frame). ``rejected_examples`` holds
     the first :data:`MAX_EXAMPLES` bad lines as ``(line_no, reason, text)``, line numbers from 1.
+    ``cut_off[file]``: a file that ends early (a crash, a copy cut short): what its reader got
+    back of the cut part and what was lost: ``frames_salvaged``; ``frames_lost``, the frames
+    known to be lost (None: none can be counted), all of them if ``lost_exact``; ``lost``, a
+    sentence. The frames read are in ``frames`` too.
     """
 
     path: str
@@ -42,6 +46,14 @@ class ImportReport:
     rejected_examples: list = field(default_factory=list)
     skipped: int = 0
     notes: list = field(default_factory=list)
+    cut_off: dict = field(default_factory=dict)
+
+    def cut(self, path: str, lost: str, *, frames_salvaged: int = 0,
+            frames_lost: int | None = None, lost_exact: bool = False, **details) -> None:
+        """``path`` was cut off: ``lost`` says where and what (also as a note)."""
+        self.cut_off[str(path)] = {"frames_salvaged": frames_salvaged, "frames_lost": frames_lost,
+                                   "lost_exact": lost_exact, "lost": lost, **details}
+        self.note(f"{path} was cut off: {lost}")
 
     def reject(self, line_no: int, reason: str, text: str) -> None:
         self.rejected += 1

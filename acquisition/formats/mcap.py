@@ -2,8 +2,8 @@
 :mod:`acquisition.mcap_format`. Lossless: every FrameBatch field round-trips exactly.
 
 Reading streams the file (bounded memory) and accepts a folder of rotated recordings.
-A file cut off by a crashed logger is read up to the cut; what was lost goes into the
-report's notes.
+A file cut off by a crashed logger is read up to the cut, a cut chunk's whole batches
+included; what was saved and lost goes into the report's ``cut_off`` and notes.
 """
 from __future__ import annotations
 
@@ -29,8 +29,13 @@ def read_mcap(path: Path, *, report: ImportReport | None = None, strict: bool = 
             yield batch
     finally:
         for name in read.truncated_files:
-            report.note(f"{name} was cut off: {read.lost.get(name, '')} "
-                        f"({read.bytes_unread.get(name, 0)} bytes unread)")
+            salvage = read.salvaged.get(name)
+            lost = f"{read.lost.get(name, '')} ({read.bytes_unread.get(name, 0)} bytes unread)"
+            report.cut(name, lost + (f"; {salvage.text()}" if salvage else ""),
+                       frames_salvaged=salvage.frames if salvage else 0,
+                       frames_lost=salvage.partial_message_frames if salvage else None,
+                       bytes_unread=read.bytes_unread.get(name, 0),
+                       salvage=salvage.as_dict() if salvage else None)
         for name, n in read.ignored_messages.items():
             report.note(f"{name}: {n} messages of other channels ignored")
 
