@@ -366,3 +366,141 @@ def test_channel_number_formats_refuse_merging_buses(tmp_path):
                        ["can1", "vcan1"])
     with pytest.raises(BusmapError, match="both be channel 1"):
         write_frames(tmp_path / "x.blf", [batch])
+
+
+# ----------------------------------------------------------------------------- cut files
+def plain_frames(n: int, buses=("can0", "can1"), seed: int = 5) -> FrameBatch:
+    """n classic frames with random ids, lengths and data, 1 ms apart."""
+    rng = np.random.default_rng(seed)
+    length = rng.integers(0, 9, n).astype(np.uint8)
+    data = rng.integers(0, 256, (n, 8), dtype=np.uint8)
+    data[np.arange(8)[None, :] >= length[:, None]] = 0
+    return FrameBatch(1_700_000_000 * 10**9 + np.arange(n, dtype=np.int64) * 1_000_000,
+                      rng.integers(0, 1 << 29, n).astype(np.uint32),
+                      np.full(n, FLAG_EXTENDED, np.uint8), length, data,
+                      rng.integers(0, len(buses), n).astype(np.int16), list(buses))
+
+
+def frame_lines(text: bytes, fmt: str) -> int:
+    """Frame lines of a text log written by busmap, counted from the format's layout."""
+    import re
+    if fmt == "candump":
+        return text.count(b"\n")
+    if fmt == "csv":
+        return max(text.count(b"\n") - 1, 0)  # one header line
+    return len(re.findall(rb"(?m)^\s*\d+\.\d+\s+\d+\s", text))  # asc: "time channel id ..."
+
+
+@pytest.mark.parametrize("ext,fmt", [("log", "candump"), ("asc", "asc"), ("csv", "csv")])
+def test_cut_text_log_gives_back_every_whole_line(tmp_path, ext, fmt):
+    """Cut at 10/50/90 % of its bytes: every frame line before the cut comes back exactly; the
+    cut line is not taken for a (shorter) frame nor raised on, and the report says so."""
+    full = tmp_path / f"full.{ext}"
+    write_frames(full, [plain_frames(500, ("can0",) if fmt == "csv" else ("can0", "can1"))])  # ASC writes ~1 ms a frame
+    whole, _ = read_all(full)
+    blob = full.read_bytes()
+    for share in (0.1, 0.5, 0.9):
+        cut = int(len(blob) * share)
+        path = tmp_path / f"cut_{share}.{ext}"
+        path.write_bytes(blob[:cut])
+        want = frame_lines(blob[:blob.rindex(b"\n", 0, cut) + 1], fmt)
+        got, report = read_all(path)
+        assert len(got) == report.frames == want > 0 and report.rejected == 0, share
+        assert_same_frames(got, whole.take(slice(0, want)))
+        cut_off = report.cut_off[str(path)]
+        assert (cut_off["frames_lost"], cut_off["frames_salvaged"]) == (1, 0)
+        assert cut_off["at_byte"] == blob.rindex(b"\n", 0, cut) + 1
+        assert blob[cut_off["at_byte"]:cut].decode().startswith(cut_off["partial_line"][:20])
+        if fmt == "candump":
+            assert f"line {want + 1} " in cut_off["lost"]
+        assert any("was cut off" in n for n in report.notes)
+    # a whole file is not cut, nor an ASC whose "End TriggerBlock" has no newline
+    assert not read_all(full)[1].cut_off
+    if fmt == "asc":
+        path = tmp_path / "no_newline.asc"
+        path.write_bytes(blob.rstrip(b"\r\n"))
+        got, report = read_all(path)
+        assert len(got) == len(whole) and not report.cut_off
+
+
+def blf_objects_before(blob: bytes, cut: int) -> int:
+    """Frames a BLF file cut at ``cut`` holds whole, worked out from the format (objects of
+    "LOBJ" header: signature, header size, version, object size, type; LOG_CONTAINER type
+    10: method 2 = zlib, its data the objects, split across containers) with zlib's
+    streaming decompressor on the cut container, apart from python-can's reader."""
+    import struct
+    import zlib
+    pos = struct.unpack_from("<L", blob, 4)[0]
+    stream = b""
+    while pos + 32 <= cut:
+        _, _, _, size, kind = struct.unpack_from("<4sHHLL", blob, pos)
+        assert kind == 10
+        method = struct.unpack_from("<H", blob, pos + 16)[0]
+        body = blob[pos + 32:min(pos + size, cut)]
+        stream += zlib.decompressobj().decompress(body) if method == 2 else body
+        pos += size + size % 4
+    count, at = 0, 0
+    while at + 16 <= len(stream):
+        at = stream.index(b"LOBJ", at)
+        size = struct.unpack_from("<L", stream, at + 8)[0]
+        if at + size > len(stream):
+            break
+        count += 1
+        at += size
+    return count
+
+
+def test_cut_blf_gives_back_every_whole_frame_and_counts_the_rest(tmp_path):
+    full = tmp_path / "full.blf"
+    write_frames(full, [plain_frames(6000)])
+    whole, _ = read_all(full)
+    blob = full.read_bytes()
+    starts = [144]
+    while starts[-1] + struct_size(blob, starts[-1]) < len(blob):
+        starts.append(starts[-1] + struct_size(blob, starts[-1]))
+    assert len(starts) >= 3
+    cuts = [int(len(blob) * share) for share in (0.1, 0.5, 0.9)]
+    for cut in cuts + [starts[1] + 7, starts[1] + 20]:  # inside a container's headers too
+        path = tmp_path / f"cut_{cut}.blf"
+        path.write_bytes(blob[:cut])
+        want = blf_objects_before(blob, cut)
+        got, report = read_all(path)
+        assert len(got) == report.frames == want, cut
+        assert_same_frames(got, whole.take(slice(0, want)))
+        cut_off = report.cut_off[str(path)]
+        # the header of a file closed, then cut (a copy cut short) counts what is missing
+        assert cut_off["frames_lost"] == len(whole) - want and "header counts 6,000 objects" in cut_off["lost"]
+        cut_container = max(s for s in starts if s < cut)
+        whole_headers = cut - cut_container >= 32  # else python-can is stopped before it
+        assert cut_off["frames_salvaged"] == (want - blf_objects_before(blob, cut_container) if whole_headers else 0)
+    # a crashed writer's header (file size 144, no objects): the loss cannot be counted
+    crashed = bytearray(blob[:cuts[1]])
+    crashed[16:24] = (144).to_bytes(8, "little")
+    crashed[32:36] = bytes(4)
+    path = tmp_path / "crashed.blf"
+    path.write_bytes(bytes(crashed))
+    got, report = read_all(path)
+    assert len(got) == blf_objects_before(blob, cuts[1])
+    assert report.cut_off[str(path)]["frames_lost"] is None and "cannot be counted" in report.cut_off[str(path)]["lost"]
+    path.write_bytes(blob[:100])
+    with pytest.raises(InputError, match=r"crashed\.blf.*cut inside the BLF file header"):
+        read_all(path)
+
+
+def struct_size(blob: bytes, pos: int) -> int:
+    """Size of the BLF object at ``pos`` with its padding."""
+    size = int.from_bytes(blob[pos + 8:pos + 12], "little")
+    return size + size % 4
+
+
+def test_cut_mf4_is_a_clear_error_naming_the_missing_block(tmp_path):
+    full = tmp_path / "full.mf4"
+    write_frames(full, [plain_frames(500)])
+    blob = full.read_bytes()
+    for share in (0.1, 0.5, 0.9, 0.99):
+        path = tmp_path / f"cut_{share}.mf4"
+        path.write_bytes(blob[:int(len(blob) * share)])
+        with pytest.raises(InputError, match=rf"cut_{share}\.mf4.*cut at byte {int(len(blob) * share)}, "
+                                             r"before the (data group|channel group|data) block"):
+            read_all(path)
+    assert len(read_all(full)[0]) == 500

@@ -12,6 +12,7 @@ lines with examples). Every writer is ``writer(path, batches, *, metadata=None, 
 from __future__ import annotations
 
 import importlib
+import io
 import pkgutil
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -192,6 +193,76 @@ def write_frames(path: str | Path, batches: Iterable[FrameBatch], fmt: str | Non
     if spec.writer is None:
         raise BusmapError(f"busmap cannot write the {name} format (read only)")
     return spec.writer(Path(path), batches, metadata=metadata, **opts)
+
+
+# ----------------------------------------------------------------------------- cut text files
+#: Bytes read at a time from a text file's end to find its last newline.
+_TAIL_BYTES = 64 * 1024
+
+
+def whole_lines_end(path: Path) -> tuple[int, bytes]:
+    """(byte where the file's whole lines end, the partial line after it: ``b""`` when the file
+    ends in a newline). Reads the file's tail only."""
+    with open(path, "rb") as fh:
+        pos = fh.seek(0, 2)
+        tail = b""
+        while pos > 0:
+            step = min(_TAIL_BYTES, pos)
+            pos -= step
+            fh.seek(pos)
+            tail = fh.read(step) + tail
+            nl = tail.rfind(b"\n")
+            if nl >= 0:
+                return pos + nl + 1, tail[nl + 1:]
+    return 0, tail
+
+
+def note_cut_line(report: ImportReport, path: Path, end: int, tail: bytes,
+                  line_no: int | None = None) -> None:
+    """A text log whose last line has no newline was cut off while that line was written
+    (every writer busmap reads ends its lines): the line is not read, its frame is lost."""
+    where = f"line {line_no}" if line_no is not None else f"the line at byte {end}"
+    report.cut(str(path), f"the file ends inside {where} ({len(tail)} bytes, no newline): "
+               "that line is not read, its frame is lost", frames_lost=1, at_byte=end,
+               partial_line=tail[:120].decode("utf-8", "replace"))
+
+
+class PrefixReader(io.RawIOBase):
+    """The first ``limit`` bytes of a binary file, as a readable raw stream."""
+
+    def __init__(self, fh, limit: int) -> None:
+        self.fh, self.left = fh, limit
+
+    def readable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self.fh.tell()
+
+    def readinto(self, buf) -> int:
+        n = self.fh.readinto(memoryview(buf)[:min(len(buf), self.left)])
+        self.left -= n
+        return n
+
+    def close(self) -> None:
+        self.fh.close()
+        super().close()
+
+
+def open_whole_lines(path: Path, report: ImportReport, complete=lambda tail: False):
+    """A text stream of ``path`` that ends with its last whole line, for python-can's text
+    readers, which take a cut last line for a frame or raise on it; the cut line goes to
+    ``report`` (:func:`note_cut_line`) unless ``complete(tail)`` says the file ends so."""
+    import locale
+
+    end, tail = whole_lines_end(path)
+    if tail.strip() and not complete(tail):
+        note_cut_line(report, path, end, tail)
+    else:
+        end += len(tail)
+    raw = PrefixReader(open(path, "rb"), end)
+    # python-can opens a path in the locale's encoding; the same here
+    return io.TextIOWrapper(io.BufferedReader(raw), encoding=locale.getpreferredencoding(False))
 
 
 # ----------------------------------------------------------------------------- python-can formats

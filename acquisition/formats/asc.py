@@ -26,7 +26,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from acquisition.formats import (FormatSpec, ImportReport, messages_to_batches,
-                                 write_messages)
+                                 open_whole_lines, write_messages)
 from acquisition.frames import FLAG_FD, FLAG_REMOTE, FrameBatch
 
 
@@ -35,7 +35,9 @@ def read_asc(path: Path, *, report: ImportReport | None = None, strict: bool = F
     import can
 
     report = report if report is not None else ImportReport(str(path), "asc")
-    reader = can.ASCReader(str(path), relative_timestamp=False)
+    # Vector's and python-can's writers end the file with "End TriggerBlock", maybe no newline
+    lines = open_whole_lines(path, report, complete=lambda tail: tail.strip() == b"End TriggerBlock")
+    reader = can.ASCReader(lines, relative_timestamp=False)
     try:
         for batch in messages_to_batches(reader, report, time_unit_ns=1000):
             # ASCReader takes a CAN FD frame with no data for a remote frame, which CAN FD

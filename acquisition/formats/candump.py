@@ -40,7 +40,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from acquisition.errors import BusmapError, InputError
-from acquisition.formats import FormatSpec, ImportReport
+from acquisition.formats import FormatSpec, ImportReport, note_cut_line
 from acquisition.frames import (CLASSIC_WIDTH, FD_LENGTHS, FD_WIDTH, FLAG_BRS, FLAG_ERROR,
                                 FLAG_ESI, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE, FLAG_TX,
                                 FrameBatch)
@@ -70,8 +70,10 @@ SPACE, TAB, CR, LF = 32, 9, 13, 10
 
 
 # ----------------------------------------------------------------------------- chunked lines
-def _chunks(path: Path, chunk_bytes: int = CHUNK_BYTES) -> Iterator[tuple[bytes, int]]:
-    """(text ending in a newline, number of the chunk's first line counted from 1)."""
+def _chunks(path: Path, report: ImportReport,
+            chunk_bytes: int = CHUNK_BYTES) -> Iterator[tuple[bytes, int]]:
+    """(text ending in a newline, number of the chunk's first line counted from 1). A last
+    line without a newline was cut off while candump wrote it: it goes to ``report``."""
     line_no = 1
     carry = b""
     try:
@@ -91,8 +93,8 @@ def _chunks(path: Path, chunk_bytes: int = CHUNK_BYTES) -> Iterator[tuple[bytes,
             carry = block[cut:]
             yield block[:cut], line_no
             line_no += block.count(b"\n", 0, cut)
-    if carry:
-        yield carry + b"\n", line_no
+    if carry.strip():
+        note_cut_line(report, path, Path(path).stat().st_size - len(carry), carry, line_no)
 
 
 def _lines(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -332,7 +334,7 @@ def read_log(path: Path, *, report: ImportReport | None = None, strict: bool = F
     """Frames of a ``candump -L`` file, one batch per chunk; bad lines counted in ``report``."""
     path = Path(path)
     report = report if report is not None else ImportReport(str(path), "candump")
-    for chunk, line0 in _chunks(path, chunk_bytes):
+    for chunk, line0 in _chunks(path, report, chunk_bytes):
         batch = _parse_log_chunk(chunk, line0, report, strict, path)
         if len(batch):
             yield batch
@@ -476,7 +478,7 @@ def read_bracket(path: Path, *, report: ImportReport | None = None, strict: bool
     report = report if report is not None else ImportReport(str(path), "candump-bracket")
     delta = None if timestamps == "auto" else timestamps == "delta"
     offset_ns = 0
-    for chunk, line0 in _chunks(path, chunk_bytes):
+    for chunk, line0 in _chunks(path, report, chunk_bytes):
         batch = _parse_bracket_chunk(chunk, line0, report, strict, path)
         if not len(batch):
             continue

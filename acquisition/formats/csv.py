@@ -17,7 +17,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from acquisition.errors import BusmapError
-from acquisition.formats import FormatSpec, ImportReport, messages_to_batches
+from acquisition.formats import FormatSpec, ImportReport, messages_to_batches, open_whole_lines
 from acquisition.frames import FLAG_BRS, FLAG_ESI, FLAG_FD, FLAG_TX, FrameBatch
 
 
@@ -26,7 +26,7 @@ def read_csv(path: Path, *, report: ImportReport | None = None, strict: bool = F
     import can
 
     report = report if report is not None else ImportReport(str(path), "csv")
-    reader = can.CSVReader(str(path))
+    reader = can.CSVReader(open_whole_lines(path, report))
     try:
         yield from messages_to_batches(reader, report, time_unit_ns=1000)
     finally:

@@ -13,13 +13,22 @@ Round trip busmap -> .mf4 -> busmap:
 * writing is vectorised per batch into python-can's record layout (see
   ``BatchMF4Writer``); reading goes through MF4Reader, one Message per frame.
 * frames come back merged in time order across the three groups (python-can's reader).
+
+A file cut off cannot be salvaged: asammdf writes the data blocks first and the blocks that
+describe their records (data groups, channel groups, channels: ASAM MDF 4.1 §6) after them,
+when the file is closed, and the header's links point to them. Before a cut, the data has
+no record layout, so busmap raises an :class:`InputError` saying where the file was cut and
+which block is missing (:func:`mf4_cut`), instead of asammdf's error.
 """
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
+
+from acquisition.errors import InputError
 
 from acquisition.formats import (FormatSpec, ImportReport, channel_number, check_channels,
                                  messages_to_batches)
@@ -27,12 +36,59 @@ from acquisition.frames import (FLAG_BRS, FLAG_ERROR, FLAG_ESI, FLAG_EXTENDED, F
                                 FLAG_REMOTE, FLAG_TX, FrameBatch)
 
 
+#: MDF 4 block header ("##XX", reserved, length, link count) and where the header block is
+_BLOCK_HEAD = struct.Struct("<4s4xQQ")
+_HD_AT = 64
+
+
+def _link(fh, at: int, size: int, index: int) -> tuple[str, int] | None:
+    """(block id, link ``index``) of the block at ``at``; None if the block is not all there."""
+    fh.seek(at)
+    head = fh.read(_BLOCK_HEAD.size + 8 * (index + 1))
+    if at + _BLOCK_HEAD.size > size or len(head) < _BLOCK_HEAD.size + 8 * (index + 1):
+        return None
+    block_id, length, _ = _BLOCK_HEAD.unpack_from(head)
+    if at + length > size:
+        return None
+    return block_id.decode("latin-1"), struct.unpack_from("<Q", head, _BLOCK_HEAD.size + 8 * index)[0]
+
+
+def mf4_cut(path: Path) -> str | None:
+    """Why a cut MF4 file cannot be read: a data group (HD link 0, then each DG's link 0),
+    its channel group (DG link 1, whole) or its data (DG link 2) lies past the end; or None."""
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        hd = _link(fh, _HD_AT, size, 0)
+        if hd is None or hd[0] != "##HD":
+            return f"cut at byte {size}, inside the file's header block" if size < 4096 else None
+        at, seen = hd[1], set()
+        while at and at not in seen:
+            seen.add(at)
+            links = [_link(fh, at, size, i) for i in range(3)]
+            if None in links:
+                return (f"cut at byte {size}, before the data group block at byte {at}, which "
+                        "says how its records are laid out")
+            if _link(fh, links[1][1], size, 0) is None:
+                return f"cut at byte {size}, before the channel group block at byte {links[1][1]}"
+            if links[2][1] >= size:
+                return f"cut at byte {size}, before the data block at byte {links[2][1]}"
+            at = links[0][1]
+    return None
+
+
 def read_mf4(path: Path, *, report: ImportReport | None = None, strict: bool = False,
              **_: object) -> Iterator[FrameBatch]:
     import can
 
     report = report if report is not None else ImportReport(str(path), "mf4")
-    reader = can.MF4Reader(str(path))
+    why = mf4_cut(Path(path))
+    if why is not None:
+        raise InputError(f"an MF4 file {why}: without the blocks asammdf writes when it closes "
+                         "the file its data cannot be read, no frames are salvaged", path=path)
+    try:
+        reader = can.MF4Reader(str(path))
+    except Exception as err:  # asammdf raises what its parser meets (ValueError, struct.error)
+        raise InputError(f"asammdf cannot read it as MF4: {err}", path=path) from None
     try:
         yield from messages_to_batches(reader, report, time_unit_ns=1000)
     finally:
