@@ -663,6 +663,9 @@ class _FileScan:
     def _salvage(self, f, offset: int) -> Iterator[tuple]:
         """The whole records of a Chunk record cut in its compressed data (see :class:`Salvage`)."""
         f.seek(offset)
+        if f.read(1) != bytes([Opcode.CHUNK]):
+            return  # a cut summary, attachment, ...: nothing of it is frames
+        f.seek(offset)
         found = _cut_chunk(f.read(), offset)
         if found is None:
             return

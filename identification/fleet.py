@@ -159,7 +159,8 @@ def scan_file(path: str, fallback: tuple[str, str] | None = None) -> dict:
             vehicle, source = fallback
         info = summarize(path)
         if not info["frames"]:
-            raise InputError("no CAN frames" + (f" ({info['lost'].get(str(path))})"
+            why = [info["lost"].get(str(path)), (info["salvaged"].get(str(path)) or {}).get("text")]
+            raise InputError("no CAN frames" + (f" ({'; '.join(w for w in why if w)})"
                                                 if info["truncated"] else ""), path=path)
         sha = sha256_file(path)
         return {"status": "scanned", "size": st.st_size, "mtime_ns": st.st_mtime_ns,
