@@ -485,6 +485,11 @@ def test_cut_blf_gives_back_every_whole_frame_and_counts_the_rest(tmp_path):
     path.write_bytes(blob[:100])
     with pytest.raises(InputError, match=r"crashed\.blf.*cut inside the BLF file header"):
         read_all(path)
+    corrupt = bytearray(blob)
+    corrupt[starts[0] + 40] ^= 0xFF  # in the first container's zlib stream: bad input, no traceback
+    path.write_bytes(bytes(corrupt))
+    with pytest.raises(InputError, match=r"crashed\.blf.*corrupt BLF data in the object before byte"):
+        read_all(path)
 
 
 def struct_size(blob: bytes, pos: int) -> int:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import io
 import struct
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -77,7 +78,7 @@ def blf_layout(path: Path) -> BlfLayout:
         size = fh.seek(0, io.SEEK_END)
         fh.seek(0)
         head = fh.read(_FILE_HEAD.size)
-        if not head[:4] or not b"LOGG".startswith(head[:4]) or (len(head) >= 4 and head[:4] != b"LOGG"):
+        if not head or not b"LOGG".startswith(head[:4]):
             raise InputError("not a BLF file (it does not start with 'LOGG')", path=path)
         pos = _FILE_HEAD.unpack(head)[1] if len(head) == _FILE_HEAD.size else size + 1
         if pos > size:
@@ -147,6 +148,9 @@ def read_blf(path: Path, *, report: ImportReport | None = None, strict: bool = F
 
     try:
         yield from messages_to_batches(counted(), report, time_unit_ns=1000)
+    except (can.io.blf.BLFParseError, struct.error, zlib.error) as err:
+        where = "" if stream.closed else f" in the object before byte {stream.tell()}"
+        raise InputError(f"corrupt BLF data{where}: {err or type(err).__name__}", path=path) from None
     finally:
         reader.stop()
     _note_cut(report, Path(path), layout, salvaged[0])
