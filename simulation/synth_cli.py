@@ -42,6 +42,9 @@ def synth_command(sub) -> None:
     p.add_argument("--no-noise", action="store_true",
                    help="a clean bus: no sensor or GPS noise (faults and jitter stay)")
     p.add_argument("--no-log", action="store_true", help="write no candump -L copy")
+    p.add_argument("--no-effect-fuel", action="store_true",
+                   help="truth.json's effects without their fuel (saves one simulation per "
+                        "effect; [synth] effect_fuel)")
     p.add_argument("--omit", default=None,
                    help="comma-separated messages (VW, EC1, ...) to leave out, or MESSAGE.signal "
                         "to send as 'not available' (e.g. VDS.pitch_deg); 'none' for nothing; "
@@ -127,7 +130,8 @@ def run(args) -> int:
              known=known,
              seed=cfg["seed"] if args.seed is None else args.seed, effects=effects,
              simulate_fn=simulate, noise=False if args.no_noise else None,
-             write_log=False if args.no_log else None, extra_truth=extra)
+             write_log=False if args.no_log else None, extra_truth=extra,
+             effect_runs=bool(cfg["effect_fuel"]) and not args.no_effect_fuel)
     return 0
 
 

@@ -97,7 +97,7 @@ def case_recipe(base: str, name: str) -> runcache.Recipe:
         config = ["--config", "{out}/pipeline.toml"]
     synth = [*config, "synth", "-o", "{out}/rec", "--bus", "{out}/truth_bus.toml",
              "--known", known, "--seed", "11", "--minutes", MINUTES, "--no-log",
-             "--passengers", passengers, *(["--omit", omit] if omit else [])]
+             "--no-effect-fuel", "--passengers", passengers, *(["--omit", omit] if omit else [])]
     gap = ["gap", "{out}/rec/recording.mcap", "-o", "{out}/out"]
     return runcache.recipe(f"gap-{base}-{name}", synth, gap, files=files)
 

@@ -87,7 +87,7 @@ def case_recipe(name: str) -> runcache.Recipe:
     hidden = LOADS[load][2]
     known = ",".join(sorted(ALL_AUX - {hidden}))
     synth = ["synth", "-o", "{out}/rec", "--bus", "{out}/truth_bus.toml", "--known", known,
-             "--seed", "11", "--minutes", MINUTES, "--no-log", "--passengers", "0",
+             "--seed", "11", "--minutes", MINUTES, "--no-log", "--no-effect-fuel", "--passengers", "0",
              *(["--omit", omit] if omit else [])]
     gap = ["gap", "{out}/rec/recording.mcap", "-o", "{out}/out"]
     return runcache.recipe(f"gap-unknown-{name}", synth, gap,

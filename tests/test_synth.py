@@ -386,6 +386,22 @@ def test_truth_json_and_cli(tmp_path):
     assert truth["frames"]["total"] == len(ts_a)
 
 
+def test_no_effect_fuel_keeps_the_energy_and_leaves_out_the_fuel(tmp_path):
+    """``--no-effect-fuel`` (the gap tests' drives): no simulation per effect, so truth.json's
+    effects hold their energy but no fuel; the drive itself is the same."""
+    from acquisition.cli import main
+    args = ["--config", str(REPO / "pipeline.toml"), "synth", "--minutes", "0.5", "--no-log"]
+    assert main([*args, "-o", str(tmp_path / "with")]) == 0
+    assert main([*args, "--no-effect-fuel", "-o", str(tmp_path / "without")]) == 0
+    with_, without = (json.loads((tmp_path / d / "truth.json").read_text()) for d in ("with", "without"))
+    assert with_["effects"]["alternator"]["fuel_g"] > 0
+    assert set(without["effects"]) == set(with_["effects"])
+    for name, e in without["effects"].items():
+        assert "fuel_g" not in e and "fuel_l" not in e, name
+        assert e.get("energy_kwh") == with_["effects"][name].get("energy_kwh"), name
+    assert without["totals"] == with_["totals"]
+
+
 def test_cli_rejects_bad_arguments(tmp_path, capsys):
     from acquisition.cli import main
 
