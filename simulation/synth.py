@@ -263,6 +263,7 @@ class Synthesis:
     silent_frames: int = 0
     ec1: dict = field(default_factory=dict)
     reference_torque_nm: float = 0.0
+    attacks: list = field(default_factory=list)  # simulation.attacks.inject's truth entries
 
 
 class _Frames:
@@ -705,6 +706,9 @@ def synthesize(sim, bus, route: Route, cfg: dict, *, seed: int, noise: bool = Tr
     out.ec1 = _add_ec1_bam(frames, enc["EC1"], bus, cfg, end_s, send="EC1" not in omit)
     _add_address_claims(frames, cfg)
     out.silent_frames = _add_other_nodes(frames, enc, cfg, rng, end_s)
+    if cfg.get("attacks"):  # busmap synth --attack: simulation/attacks.py
+        from simulation.attacks import inject
+        out.attacks = inject(frames, cfg["attacks"], cfg["attack_settings"], cfg, enc, end_s, seed)
     out.frames = frames.batch()
     return out
 
@@ -1047,6 +1051,7 @@ def build_truth(*, bus, route: Route, sim, summary, synthesis: Synthesis, cfg: d
         "injected": {"faults": faults, "silent_node": {
                          "source_address": cfg["silent_sa"], "message": SILENT_MESSAGE,
                          "frames": synthesis.silent_frames},
+                     "attacks": {"epoch_ns": cfg["start_ns"], "classes": synthesis.attacks},
                      "unknown_pgns": [{"pgn": PROPRIETARY_PGN, "source_address": cfg["unrelated_sa"]},
                                       {"pgn": DM1_PGN, "source_address": cfg["engine_sa"]}],
                      "noise_sigma": cfg.get("noise_sigma", {}) if noise else {},
@@ -1110,6 +1115,9 @@ def synth_config(settings) -> dict:
     cfg["noise_sigma"] = dict(settings.section("synth.sensor_noise"))
     cfg["route"] = dict(settings.section("synth.route"))
     cfg["periods_s"] = dict(settings.section("synth.periods_s"))
+    attacks = settings.section("synth.attacks")
+    cfg["attacks"] = attacks["classes"]
+    cfg["attack_settings"] = {k: dict(v) for k, v in attacks.items() if isinstance(v, dict)}
     return cfg
 
 

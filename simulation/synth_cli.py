@@ -56,6 +56,11 @@ def synth_command(sub) -> None:
                         "passengers_max")
     p.add_argument("--vehicle", default=None,
                    help="vehicle id in the recording's metadata (default [synth] vehicle)")
+    p.add_argument("--attack", default=None, metavar="CLASS[,CLASS]",
+                   help="attack traffic to put on the bus (docs/attacks.md): flood, fuzz, hijack, "
+                        "tp_exhaustion, malicious_cts, bam_blocking, request_overload, tsc1, "
+                        "'all' or 'none'; settings in [synth.attacks.CLASS]; what was sent in "
+                        "truth.json injected.attacks; default [synth.attacks] classes")
     p.add_argument("--start-ns", type=int, default=None, metavar="NS",
                    help="epoch of the first frame, ns (default [synth] start_ns)")
     p.set_defaults(func=run)
@@ -99,6 +104,8 @@ def run(args) -> int:
         cfg["vehicle"] = args.vehicle
     if args.start_ns is not None:
         cfg["start_ns"] = args.start_ns
+    from simulation.attacks import parse_attacks
+    cfg["attacks"] = parse_attacks(args.attack if args.attack is not None else cfg["attacks"])
     if args.passengers is not None:
         if args.passengers < 0:
             raise BusmapError(f"--passengers must be 0 or more, not {args.passengers}")
