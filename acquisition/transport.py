@@ -116,6 +116,19 @@ class BrokenSession:
     abort_reason: int | None = None
 
 
+@dataclass(frozen=True)
+class UnmatchedCM:
+    """A TP.CM frame that fits no session (a CTS, EndOfMsgAck or Abort for a session that
+    was never opened, or of another PGN): where it came from, for reports of TP abuse."""
+
+    timestamp_ns: int
+    bus: int
+    source_address: int
+    destination_address: int
+    control: int
+    pgn: int
+
+
 class _Key(NamedTuple):
     bus: int
     source: int
@@ -195,6 +208,7 @@ class TransportReassembler:
         self._earliest_deadline = None
         self._now_ns = 0  # time of the frame being processed (or the latest seen)
         self._broken_log: list[BrokenSession] = []
+        self._unmatched_log: list[UnmatchedCM] = []
         self._counts = Counter()
         self._broken_by_reason = Counter()
         self._abort_reasons = Counter()
@@ -261,6 +275,12 @@ class TransportReassembler:
         records, self._broken_log = self._broken_log, []
         return records
 
+    def drain_unmatched(self) -> list[UnmatchedCM]:
+        """The :class:`UnmatchedCM` records collected since the last call (then forgotten;
+        at most ``keep_broken`` are kept between calls, the count ``unmatched_cm`` is whole)."""
+        records, self._unmatched_log = self._unmatched_log, []
+        return records
+
     @property
     def open_sessions(self) -> int:
         return len(self._open)
@@ -305,6 +325,13 @@ class TransportReassembler:
             return
         control = frame[0]
         pgn = frame[5] | (frame[6] << 8) | (frame[7] << 16)
+        before = self._counts["unmatched_cm"]
+        self._dispatch_cm(t, bus, sa, da, control, frame, pgn)
+        if self._counts["unmatched_cm"] != before and len(self._unmatched_log) < self.keep_broken:
+            self._unmatched_log.append(UnmatchedCM(t, bus, sa, da, control, pgn))
+
+    def _dispatch_cm(self, t: int, bus: int, sa: int, da: int, control: int, frame: bytes,
+                     pgn: int) -> None:
         if control in (CM_BAM, CM_RTS):
             self._on_announce(t, _Key(bus, sa, da), control, frame, pgn)
         elif control == CM_CTS:

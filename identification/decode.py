@@ -26,6 +26,7 @@ import pyarrow.parquet as pq
 from acquisition.frames import FrameBatch, concat
 from acquisition.j1939 import PGN_ADDRESS_CLAIMED, PGN_TP_CM, PGN_TP_DT, AddressClaimTable
 from acquisition.transport import TransportReassembler
+from identification.anomalies import AnomalyDetector, format_anomalies
 from identification.decode_kernel import (
     ERROR_FRAME, REMOTE_FRAME, SPECIAL_BUCKETS, STANDARD_ID, TRANSPORT, UNKNOWN_PGN, MessageKernel,
     bucket_frames,
@@ -103,12 +104,15 @@ class Decoder:
     use_kernel : bool
         Decode 8-byte little-endian messages with the compiled kernel; ``False`` uses the
         numpy path everywhere (the two must agree; tests compare them).
+    anomalies : dict or None
+        pipeline.toml ``[decode.anomalies]``: count attack and anomaly traffic
+        (:class:`identification.anomalies.AnomalyDetector`, summary ``anomalies``); None: not.
     """
 
     def __init__(self, plans: dict[int, MessagePlan], out_dir: Path | None, *,
                  chunk_frames: int, compression: str, transport: TransportReassembler,
-                 threads: int = 2, use_kernel: bool = True, repeat_horizon_s: float = 10.0
-                 ) -> None:
+                 threads: int = 2, use_kernel: bool = True, repeat_horizon_s: float = 10.0,
+                 anomalies: dict | None = None) -> None:
         self.plans = plans
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.chunk_frames = int(chunk_frames)
@@ -116,6 +120,8 @@ class Decoder:
         self.transport = transport
         self.claims = AddressClaimTable()
         self.repeats = RepeatFilter(repeat_horizon_s)
+        self.anomalies = (None if anomalies is None else
+                          AnomalyDetector(anomalies, [plan.pgn for plan in plans.values()]))
         self._lut = np.full(PGN_SPACE, -1, np.int32)
         self._order = list(plans.values())
         for i, plan in enumerate(self._order):
@@ -156,6 +162,7 @@ class Decoder:
         while self._inflight:
             self._wait(self._inflight.popleft())
         self.transport.finish()
+        self._drain_transport()
         self._pool.shutdown()
         for sink in self._sinks.values():
             sink.close()
@@ -189,6 +196,9 @@ class Decoder:
         pgn, sa, da, bucket, order, starts = bucket_frames(
             chunk.arbitration_id, chunk.flags, self._lut, PGN_TP_CM, PGN_TP_DT, len(self._order))
         sizes = np.diff(starts)
+        if self.anomalies is not None:
+            j1939 = order[starts[TRANSPORT]:]  # TP, unknown PGN and DBC messages: J1939 data frames
+            self.anomalies.feed(chunk.timestamp_ns[j1939], bus[j1939], chunk.arbitration_id[j1939])
         for name, code in (("error_frames", ERROR_FRAME), ("remote_frames", REMOTE_FRAME),
                            ("not_j1939_11bit", STANDARD_ID), ("transport_frames", TRANSPORT),
                            ("unknown_frames", UNKNOWN_PGN)):
@@ -208,6 +218,10 @@ class Decoder:
             if rows.size:
                 if plan.pgn == PGN_ADDRESS_CLAIMED:
                     self.claims.update(chunk.take(rows))
+                    if self.anomalies is not None:
+                        full = rows[chunk.length[rows] >= 8]
+                        self.anomalies.feed_claims(chunk.timestamp_ns[full], bus[full],
+                                                   chunk.arbitration_id[full], chunk.data[full])
                 jobs.append(self._chained(plan.name, self._emit_rows, plan, chunk, bus, sa, da, rows, words,
                                           frame_index))
         # Messages decode in parallel, and this chunk's decoding overlaps the next chunk's
@@ -251,6 +265,7 @@ class Decoder:
         """Reassemble the chunk's TP frames (rows ``tp``, in time order) and decode the results."""
         done = self.transport.feed(chunk.timestamp_ns[tp], bus[tp], chunk.arbitration_id[tp],
                                    chunk.data[tp], length=chunk.length[tp])
+        self._drain_transport()
         by_pgn: dict[int, list] = defaultdict(list)
         for m in done:
             by_pgn[m.pgn].append(m)
@@ -272,6 +287,13 @@ class Decoder:
                        np.array([m.destination_address for m in msgs], np.uint8),
                        np.array([len(m.data) for m in msgs], np.int32),
                        None, lambda: data)
+
+    def _drain_transport(self) -> None:
+        """The transport's broken sessions and unmatched TP.CM frames to the anomaly
+        detector, every chunk (the transport keeps a bounded number between drains)."""
+        if self.anomalies is not None:
+            self.anomalies.feed_transport(self.transport.drain_broken(),
+                                          self.transport.drain_unmatched())
 
     def _emit_rows(self, plan: MessagePlan, chunk: FrameBatch, bus, sa, da, rows, words,
                    frame_index) -> None:
@@ -431,6 +453,8 @@ class Decoder:
             "transport": {**self.transport.stats,
                           "reassembled_unknown_pgn": dict(self.tp_decoded_unknown)},
             "address_claims": self._claims_summary(),
+            **({"anomalies": self.anomalies.summary(self._bus_names)}
+               if self.anomalies is not None else {}),
             "repeats": {"frames": self.repeats.count, "examples": self.repeats.examples,
                         "horizon_s": self.repeats.horizon_ns / 1e9,
                         "what": "exact repeats (same time, bus, id, flags, length, data): the "
@@ -442,14 +466,15 @@ class Decoder:
 def decode_batches(batches: Iterable[FrameBatch], dbc_path: str | Path, out_dir: Path | None,
                    *, chunk_frames: int, compression: str, transport: dict,
                    threads: int = 2, use_kernel: bool = True, repeat_horizon_s: float = 10.0,
-                   progress=None) -> tuple[dict, Decoder]:
+                   progress=None, anomalies: dict | None = None) -> tuple[dict, Decoder]:
     """Decode a stream of batches; returns the summary and the decoder (for ``tables_``)."""
     plans = compile_database(load_database(dbc_path), dbc_path)
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
     decoder = Decoder(plans, out_dir, chunk_frames=chunk_frames, compression=compression,
                       transport=TransportReassembler(**transport), threads=threads,
-                      use_kernel=use_kernel, repeat_horizon_s=repeat_horizon_s)
+                      use_kernel=use_kernel, repeat_horizon_s=repeat_horizon_s,
+                      anomalies=anomalies)
     for batch in prefetch(batches):
         decoder.feed(batch)
         if progress is not None:
@@ -529,6 +554,7 @@ def format_summary(summary: dict) -> str:
     if summary["unknown_ids"]:
         top = ", ".join(f"{u['pgn']}/{u['source_address']}×{u['frames']}" for u in summary["unknown_ids"][:8])
         lines.append(f"unknown PGN/SA (top): {top}")
+    lines += format_anomalies(summary["anomalies"]) if "anomalies" in summary else []
     claims = summary["address_claims"]
     lines.append(f"address claims: {len(claims)}" + (": " if claims else "") + ", ".join(
         f"0x{c['source_address']:02X} function {c.get('function')}" for c in claims[:10]))

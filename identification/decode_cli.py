@@ -44,6 +44,7 @@ def run(args) -> int:
                                 compression=cfg["compression"], threads=cfg["threads"],
                                 repeat_horizon_s=cfg["repeat_horizon_s"],
                                 transport=settings.section("decode.transport"),
+                                anomalies=settings.section("decode.anomalies"),
                                 progress=progress)
     if progress:
         progress.done()
