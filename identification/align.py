@@ -28,6 +28,7 @@ import numpy as np
 import polars as pl
 
 from acquisition.errors import InputError
+from identification.impostor import separate
 from identification.smoothing import centred_mean
 
 #: Messages whose absence costs something, and what.
@@ -122,6 +123,66 @@ def read_claims(folder: str | Path) -> pl.DataFrame | None:
     """address_claims.parquet of the decoded folder (J1939-81 claims), if any."""
     path = Path(folder) / "address_claims.parquet"
     return pl.read_parquet(path) if path.is_file() else None
+
+
+def read_contests(folder: str | Path) -> dict[int, list[dict]]:
+    """The address-claim hijacks decode counted (summary.json ``anomalies``), by address."""
+    import json
+
+    path = Path(folder) / "summary.json"
+    if not path.is_file():
+        return {}
+    try:
+        summary = json.loads(path.read_text())
+    except ValueError as err:
+        raise InputError(f"not a readable decode summary: {err}", path=path) from None
+    hijacks = (((summary.get("anomalies") or {}).get("classes") or {}).get("hijack") or {})
+    out: dict[int, list[dict]] = {}
+    for item in hijacks.get("intervals", []):
+        out.setdefault(int(item["source_address"], 16), []).append(item)
+    return out
+
+
+def keep_genuine(table: pl.DataFrame, name: str, contest: dict, cfg: dict
+                 ) -> tuple[pl.DataFrame, dict | None]:
+    """The frames of message ``name`` from a claimed-over address that are the genuine
+    sender's (:func:`identification.impostor.separate`), and what align says about it:
+    when the other NAME claimed, which stream was kept and why, what was left out. A
+    message that gained no frames after the claim (``extra_rate_margin``) is left as it is."""
+    signals = [c[2] for c in CHANNELS if c[1] == name and c[4] == "lin" and c[2] in table.columns]
+    table = table.sort("timestamp_s", maintain_order=True)
+    t = table["timestamp_s"].to_numpy()
+    t_claim = float(contest["start_s"])
+    before, after = t[t < t_claim], t[t >= t_claim]
+    if not signals or len(before) < 2 or len(after) < 2:
+        return table, None
+    rate_before = (len(before) - 1) / max(before[-1] - before[0], 1e-9)
+    rate_after = (len(after) - 1) / max(after[-1] - after[0], 1e-9)
+    if rate_after <= (1.0 + cfg["extra_rate_margin"]) * rate_before:
+        return table, None
+    values = np.column_stack([table[s].cast(pl.Float64).fill_null(np.nan).to_numpy()
+                              for s in signals])
+    sep = separate(t, values, t_claim, cfg)
+    sa = contest["source_address"]
+    why = (f"NAME {contest['claimant_name']} claimed {sa} at {t_claim:.2f} s, held by NAME "
+           f"{contest['holder_name']} since {contest['holder_claimed_at_s']:.2f} s; {name} from "
+           f"{sa} then came at {rate_after:.1f}/s instead of {rate_before:.1f}/s. ")
+    if sep.period_s is None:
+        why += sep.why
+    else:
+        why += (f"Kept the first claimant's frames: its period {1e3 * sep.period_s:.1f} ms "
+                f"(±{1e3 * sep.tolerance_s:.1f} ms) of before the claim and, where two frames "
+                f"shared a slot, the one continuing its values; rejected {sep.rejected} frames"
+                + (f" (median spacing {1e3 * sep.impostor_period_s:.1f} ms, the last at "
+                   f"{sep.impostor_last_s:.2f} s)" if sep.impostor_period_s else ""))
+    entry = {"message": name, "source_address": sa, "claimed_at_s": t_claim,
+             "genuine_name": contest["holder_name"], "impostor_name": contest["claimant_name"],
+             "kept_frames": int(sep.keep.sum()), "rejected_frames": sep.rejected,
+             "genuine_period_s": sep.period_s, "tolerance_s": sep.tolerance_s,
+             "impostor_period_s": sep.impostor_period_s, "impostor_last_s": sep.impostor_last_s,
+             "ambiguous_slots": sep.ambiguous_slots,
+             "left_out_s": [list(x) for x in sep.left_out], "why": why}
+    return table.filter(pl.Series(sep.keep)), entry
 
 
 # ---- source selection --------------------------------------------------------------------
@@ -459,6 +520,8 @@ def align(folder: str | Path, cfg: dict, assumed: dict, *, fuel_lag: dict | None
     messages = sorted({c[1] for c in CHANNELS} | {"EC1", "VW"})
     tables = read_decoded(folder, messages)
     claims = read_claims(folder)
+    contests = read_contests(folder)
+    contested: list[dict] = []
     gaps = silent_gaps(tables, cfg["active_gap_s"])
     sources, series, missing, not_identified = {}, {}, {}, []
     spikes, why_missing = {}, {}
@@ -482,6 +545,10 @@ def align(folder: str | Path, cfg: dict, assumed: dict, *, fuel_lag: dict | None
         sa = choice.pop("source_address_int")
         sources[name] = choice
         series[name] = table.filter(pl.col("source_address") == sa)
+        for contest in contests.get(sa, []):  # another NAME claimed the address (J1939-81)
+            series[name], entry = keep_genuine(series[name], name, contest, cfg["contest"])
+            if entry is not None:
+                contested.append(entry)
     if "EEC1" in series:
         series["EEC1"] = with_high_resolution_torque(series["EEC1"])
 
@@ -562,6 +629,16 @@ def align(folder: str | Path, cfg: dict, assumed: dict, *, fuel_lag: dict | None
         cols["fuel_rate_raw_g_per_h"] = np.full(len(grid), np.nan)
         cols["fuel_rate_g_per_h"] = np.full(len(grid), np.nan)
 
+    for entry in contested:  # where the genuine frames could not be told apart
+        for lo, hi in entry["left_out_s"]:
+            rows = (grid >= lo) & (grid <= hi)
+            for col in cols:
+                if col != "time_s":
+                    cols[col] = np.where(rows, np.nan, cols[col])
+            not_identified.append({"what": f"every channel from {lo:.1f} to {hi:.1f} s",
+                                   "why": f"{entry['message']} from {entry['source_address']}: "
+                                          "two senders' frames could not be told apart "
+                                          "(same slots, plausible values alike)"})
     table = _to_frame(cols)
     for name, what in LOST.items():
         if name in missing:
@@ -574,6 +651,7 @@ def align(folder: str | Path, cfg: dict, assumed: dict, *, fuel_lag: dict | None
                   "engine_inertia_kg_m2": (ec1 or {}).get("engine_moment_of_inertia_kgm2"),
                   "fuel_lag": fuel_lag, "friction": friction.summary(),
                   "pitch_acceleration_share": pitch_share, "sources": sources,
+                  "contested_addresses": contested,
                   "missing_messages": missing,
                   "time_span_s": [t_start, t_end], "dt_s": dt}
     status = "ok"

@@ -181,7 +181,7 @@ class AnomalyDetector:
             if not hot.size:
                 continue
             excess = np.maximum(counts[rows] - nominal, 0.0)
-            for lo, hi in _runs(second[hot], cfg["merge_gap_s"]):
+            for lo, hi in runs(second[hot], cfg["merge_gap_s"]):
                 # the interval's edge seconds hold part of it too: their frames above nominal
                 inside = (second[rows] >= lo - 1) & (second[rows] <= hi + 1)
                 seconds = np.arange(lo, hi + 1)
@@ -209,7 +209,7 @@ class AnomalyDetector:
             rows = np.flatnonzero(rare & (bus == b))
             secs, distinct = np.unique(second[rows], return_counts=True)
             hot = secs[distinct >= cfg["fuzz_min_ids_per_s"]]
-            for lo, hi in _runs(hot, cfg["merge_gap_s"]):
+            for lo, hi in runs(hot, cfg["merge_gap_s"]):
                 inside = rows[(second[rows] >= lo - 1) & (second[rows] <= hi + 1)]
                 out.append({"bus": b, "start_s": t0 + lo, "end_s": t0 + hi + 1,
                             "events": int(counts[inside].sum()),
@@ -224,7 +224,7 @@ class AnomalyDetector:
             secs, inv = np.unique(second[rows], return_inverse=True)
             per_second = np.bincount(inv, weights=counts[rows])
             hot = secs[per_second > self.cfg["request_max_per_s"]]
-            for lo, hi in _runs(hot, self.cfg["merge_gap_s"]):
+            for lo, hi in runs(hot, self.cfg["merge_gap_s"]):
                 inside = (secs >= lo - 1) & (secs <= hi + 1)
                 out.append({"bus": b, "source_address": f"0x{s:02X}", "start_s": t0 + lo,
                             "end_s": t0 + hi + 1, "events": int(per_second[inside].sum()),
@@ -237,7 +237,7 @@ class AnomalyDetector:
         for b, s, d in sorted(set(zip(bus[foreign].tolist(), sa[foreign].tolist(),
                                       da[foreign].tolist()))):
             rows = np.flatnonzero(foreign & (bus == b) & (sa == s) & (da == d))
-            for lo, hi in _runs(np.unique(second[rows]), self.cfg["merge_gap_s"]):
+            for lo, hi in runs(np.unique(second[rows]), self.cfg["merge_gap_s"]):
                 inside = rows[(second[rows] >= lo) & (second[rows] <= hi)]
                 out.append({"bus": b, "source_address": f"0x{s:02X}",
                             "destination_address": f"0x{d:02X}", "start_s": t0 + lo,
@@ -274,7 +274,7 @@ class AnomalyDetector:
         for b in sorted({e[1] for e in events}):
             mine = [e for e in events if e[1] == b]
             t = np.array([e[0] for e in mine], np.int64)
-            for lo, hi in _runs(t, self.cfg["merge_gap_s"] * 1e9, index=True):
+            for lo, hi in runs(t, self.cfg["merge_gap_s"] * 1e9, index=True):
                 chunk = mine[lo:hi + 1]
                 out.append({"bus": b, "start_s": chunk[0][0] / 1e9, "end_s": chunk[-1][0] / 1e9,
                             "events": len(chunk),
@@ -290,7 +290,7 @@ def _median_with_zeros(counts: np.ndarray, seconds: int) -> float:
     return float(np.median(values))
 
 
-def _runs(values: np.ndarray, gap, index: bool = False) -> list[tuple]:
+def runs(values: np.ndarray, gap, index: bool = False) -> list[tuple]:
     """(first, last) of each run of sorted ``values`` whose steps are at most ``gap``
     (with ``index``: their positions instead)."""
     values = np.asarray(values)

@@ -79,8 +79,31 @@ def _decode_document(summary: dict) -> dict:
             "identified": {k: v for k, v in summary.items()
                            if isinstance(v, (int, float, str)) and not isinstance(v, bool)},
             "not_identified": [], "plots": [],
-            "counts": {"messages": len(messages), **(summary.get("counts") or {})},
+            "counts": {"messages": len(messages), **(summary.get("counts") or {}),
+                       **{f"anomalies.{cls}": entry["events"] for cls, entry in
+                          ((summary.get("anomalies") or {}).get("classes") or {}).items()}},
+            "anomalies": anomaly_rows(summary.get("anomalies")),
             "elapsed_s": summary.get("seconds")}
+
+
+def anomaly_rows(anomalies: dict | None) -> list[tuple]:
+    """decode's attack and anomaly intervals as report rows: class, from, to (s from the
+    first frame), source address(es), events, what (identification/anomalies.py)."""
+    if not anomalies:
+        return []
+    t0 = anomalies.get("first_frame_s", 0.0)
+    rows = []
+    for cls, entry in anomalies["classes"].items():
+        for item in entry["intervals"]:
+            sources = item.get("source_address") or ", ".join(item.get("source_addresses", {}))
+            if item.get("distinct_source_addresses", 0) > len(item.get("source_addresses", {})):
+                sources += f" ... ({item['distinct_source_addresses']} addresses)"
+            rows.append((cls, round(item["start_s"] - t0, 1), round(item["end_s"] - t0, 1),
+                         sources, item["events"], entry["what"]))
+        if entry.get("intervals_not_listed"):
+            rows.append((cls, None, None, "", None,
+                         f"{entry['intervals_not_listed']} more intervals (counted in events)"))
+    return rows
 
 
 def _decoded_input(out: Path) -> str | None:
@@ -456,6 +479,9 @@ def render_html(out: Path, run: dict, title: str) -> str:
         counts = flatten(doc.get("counts") or {})
         if counts:
             parts.append(_table(counts, ("count", "value")))
+        if doc.get("anomalies"):
+            parts.append(_table(doc["anomalies"], ("attack or anomaly", "from s", "to s",
+                                                   "source address", "events", "what")))
         for plot in doc.get("plots") or []:
             if isinstance(plot, dict) and plot.get("file"):
                 parts.append(embedded_png(out, plot["file"], plot.get("title", plot["file"])))
