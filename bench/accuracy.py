@@ -109,6 +109,22 @@ def fuel_map_accuracy(run: Path, truth: Path) -> dict:
     return result
 
 
+def fuel_map_difference(run: Path, reference_run: Path, truth: Path) -> dict:
+    """One run's fuel map against another's (an attacked recording's against the clean one
+    of the same drive): |difference| in % of the reference map at the reference run's
+    visited points inside its hull with positive torque (as :func:`fuel_map_accuracy`)."""
+    run, reference_run, truth = Path(run), Path(reference_run), Path(truth)
+    speed, _, axis = visited_points(reference_run, truth)
+    hull = Polygon(np.array(json.loads((reference_run / "fuelmap" / "fuelmap.json").read_text())
+                            ["identified"]["hull"]))
+    inside = hull.contains_points(np.c_[speed, axis]) & (axis > 0)
+    speed, axis = speed[inside], axis[inside]
+    ref = FuelInterpolator(read_map(reference_run / "maps" / "engine.vmap"))(speed, axis,
+                                                                             outside="nearest")
+    ours = FuelInterpolator(read_map(run / "maps" / "engine.vmap"))(speed, axis, outside="nearest")
+    return _errors_pct(ours, ref)
+
+
 def fuel_delay_error_s(run: Path, truth: Path) -> float:
     """Estimated minus true mean delay of the LFE fuel-rate signal, s."""
     found = json.loads((Path(run) / "aligned.json").read_text())["identified"]["fuel_lag"]["delay_s"]

@@ -84,27 +84,27 @@ def _track(t, values, i, period, tol, scale, keep, cfg) -> list[float]:
     of the ambiguous slots."""
     n = len(t)
     last_t, last_v = t[i - 1], values[i - 1]
-    slot, ambiguous = 1, []
+    slot, since, ambiguous = 1, 1, []   # slots since last_t; since the last genuine value
     while i < n:
         expected = last_t + slot * period
         if t[i] < expected - tol:       # between slots: not the genuine schedule
             i += 1
             continue
         if t[i] > expected + tol:       # the genuine frame of this slot is missing
-            slot += 1
+            slot, since = slot + 1, since + 1
             continue
         j = i
         while j < n and t[j] <= expected + tol:
             j += 1
-        chosen = 0 if j - i == 1 else _choose(values[i:j], last_v, scale, slot, cfg)
-        if chosen == AMBIGUOUS:
+        chosen = 0 if j - i == 1 else _choose(values[i:j], last_v, scale, since, cfg)
+        if chosen == AMBIGUOUS:         # the schedule goes on from the slot, the values wait
             ambiguous.append(float(expected))
-            last_t, slot = expected, 1
+            last_t, slot, since = expected, 1, since + 1
         elif chosen == NONE:            # none continues the genuine values: it is missing
-            slot += 1
+            slot, since = slot + 1, since + 1
         else:
             keep[i + chosen] = True
-            last_t, last_v, slot = t[i + chosen], values[i + chosen], 1
+            last_t, last_v, slot, since = t[i + chosen], values[i + chosen], 1, 1
         i = j
     return ambiguous
 
