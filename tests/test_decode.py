@@ -204,8 +204,14 @@ def test_real_truck_recording_decodes(tmp_path):
     assert REAL.is_file(), f"the real recording is missing: {REAL}"
     from acquisition.formats import read_frames
 
+    from acquisition.settings import Settings
+
+    anomalies = Settings.load(REPO / "pipeline.toml").section("decode.anomalies")
     summary, dec = decode_batches(read_frames(REAL), DBC, tmp_path, chunk_frames=5000,
-                                  compression="zstd", transport=TRANSPORT)
+                                  compression="zstd", transport=TRANSPORT, anomalies=anomalies)
+    # a real truck's normal traffic (several ECUs, proprietary PGNs, BAMs, Requests) is no attack
+    assert {c: e["events"] for c, e in summary["anomalies"]["classes"].items()} == \
+        dict.fromkeys(summary["anomalies"]["classes"], 0)
     eec1 = pl.read_parquet(tmp_path / "EEC1.parquet")
     first = eec1.row(0, named=True)
     assert first["engine_speed_rpm"] == pytest.approx(1531.625)
