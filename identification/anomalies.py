@@ -156,9 +156,8 @@ class AnomalyDetector:
         f = split_ids(ident)
         pgn, sa = f.pgn.astype(np.int64), f.source_address.astype(np.int64)
         active = {b: len(np.unique(second[bus == b])) for b in np.unique(bus).tolist()}
-        total_per_second = Counter()
-        for (b, s), n in zip(zip(bus.tolist(), second.tolist()), counts.tolist()):
-            total_per_second[(b, s)] += n
+        bus_second, inv = np.unique((bus << 32) | second, return_inverse=True)
+        total_per_second = (bus_second, np.bincount(inv, weights=counts))  # every id's frames
         protocol = np.isin(pgn, PROTOCOL_PGNS)
         return {
             "flood": self._floods(second, bus, ident, counts, ~protocol, active, total_per_second, t0),
@@ -184,9 +183,10 @@ class AnomalyDetector:
             for lo, hi in runs(second[hot], cfg["merge_gap_s"]):
                 # the interval's edge seconds hold part of it too: their frames above nominal
                 inside = (second[rows] >= lo - 1) & (second[rows] <= hi + 1)
-                seconds = np.arange(lo, hi + 1)
-                frames_all = sum(total_per_second[(b, s)] for s in seconds.tolist())
-                load = frames_all * cfg["bits_per_frame"] / cfg["bitrate_bps"] / len(seconds)
+                keys, totals = total_per_second
+                span = (keys >= (b << 32) | lo) & (keys <= (b << 32) | hi)
+                load = (totals[span].sum() * cfg["bits_per_frame"] / cfg["bitrate_bps"]
+                        / (hi - lo + 1))
                 out.append({"bus": b, "id": f"0x{g & 0x1FFFFFFF:08X}",
                             "source_address": f"0x{g & 0xFF:02X}",
                             "start_s": t0 + lo, "end_s": t0 + hi + 1,
