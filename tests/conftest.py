@@ -53,7 +53,8 @@ SERIAL_FILES = VM_FILES | {"test_replay.py"}
 #: The files that take longest (`make test`'s durations report), started first so that the
 #: two workers finish together (longest-processing-time-first scheduling).
 LONGEST_FIRST = ("test_gap.py", "test_identification_e2e.py", "test_roadload.py",
-                 "test_converter.py", "test_torque.py", "test_fleet.py", "test_road.py",
+                 "test_converter.py", "test_torque.py", "test_fleet.py", "test_attacks.py",
+                 "test_road.py",
                  "test_vcan.py", "test_hybrid.py")
 
 
