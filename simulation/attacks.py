@@ -66,15 +66,24 @@ def inject(frames, classes, settings: dict, cfg: dict, enc, end_s: float, seed: 
     """Add the frames of each attack class in ``classes`` to ``frames``; returns one truth
     entry per class. ``settings`` is ``[synth.attacks]`` ({class: its table}), ``cfg`` the
     bus's ``[synth]`` (source addresses, periods), ``enc`` the DBC encoder."""
+    from acquisition.errors import BusmapError
+
     rng = np.random.default_rng([seed, 0xA77AC])  # its own stream: the clean frames stay
     out = []
     for name in classes:
+        if name not in settings:
+            raise BusmapError(f"pipeline.toml has no [synth.attacks.{name}]")
         s = settings[name]
-        start = max(float(s["start_s"]), 0.3)
-        stop = float(end_s) if float(s["end_s"]) <= 0 else min(float(s["end_s"]), float(end_s))
-        if stop <= start:
-            continue
-        entry = INJECTORS[name](frames, s, cfg, enc, start, stop, rng)
+        try:
+            start = max(float(s["start_s"]), 0.3)
+            stop = float(end_s) if float(s["end_s"]) <= 0 else min(float(s["end_s"]), float(end_s))
+            if stop <= start:  # said in the truth, not left out silently
+                out.append({"class": name, "start_s": start, "end_s": stop, "frames": 0,
+                            "source_addresses": [], "why": "the drive ends before its start_s"})
+                continue
+            entry = INJECTORS[name](frames, s, cfg, enc, start, stop, rng)
+        except KeyError as err:
+            raise BusmapError(f"[synth.attacks.{name}] has no setting {err}") from None
         out.append({"class": name, "start_s": start, "end_s": stop, **entry})
     return out
 

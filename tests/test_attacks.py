@@ -80,6 +80,19 @@ def test_parse_attacks_names_the_classes_and_refuses_unknown_ones():
         parse_attacks("flood,dos")
 
 
+def test_a_class_the_drive_is_too_short_for_is_said_in_the_truth():
+    from simulation.attacks import inject
+
+    cfg = synth.synth_config(SETTINGS)
+    frames = synth._Frames(cfg["start_ns"], cfg["timestamp_resolution_ns"])
+    [entry] = inject(frames, ["flood"], cfg["attack_settings"], cfg, None, 30.0, SEED)
+    assert entry["frames"] == 0 and "ends before" in entry["why"] and not frames.ts
+    with pytest.raises(BusmapError, match=r"\[synth.attacks.flood\] has no setting 'rate_hz'"):
+        settings = {"flood": {k: v for k, v in cfg["attack_settings"]["flood"].items()
+                              if k != "rate_hz"}}
+        inject(frames, ["flood"], settings, cfg, None, 300.0, SEED)
+
+
 def test_a_clean_recording_has_no_attack_or_anomaly(decoded):
     _, summary = decoded["clean"]
     counts = {c: e["events"] for c, e in summary["anomalies"]["classes"].items()}
