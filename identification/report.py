@@ -77,7 +77,9 @@ def _decode_document(summary: dict) -> dict:
     cut off says what of its cut part was saved and what was lost."""
     messages = summary.get("messages") or {}
     cut_off = (summary.get("input") or {}).get("cut_off") or {}
-    counts = {"messages": len(messages), **(summary.get("counts") or {})}
+    counts = {"messages": len(messages), **(summary.get("counts") or {}),
+              **{f"anomalies.{cls}": entry["events"] for cls, entry in
+                 ((summary.get("anomalies") or {}).get("classes") or {}).items()}}
     if cut_off:
         counts.update(cut_off_files=len(cut_off),
                       frames_salvaged=sum(c.get("frames_salvaged") or 0 for c in cut_off.values()),
@@ -87,7 +89,29 @@ def _decode_document(summary: dict) -> dict:
                            if isinstance(v, (int, float, str)) and not isinstance(v, bool)},
             "not_identified": [{"what": f"the frames after the cut of {name}", "why": c.get("lost")}
                                for name, c in cut_off.items()],
-            "plots": [], "counts": counts, "elapsed_s": summary.get("seconds")}
+            "plots": [], "counts": counts,
+            "anomalies": anomaly_rows(summary.get("anomalies")),
+            "elapsed_s": summary.get("seconds")}
+
+
+def anomaly_rows(anomalies: dict | None) -> list[tuple]:
+    """decode's attack and anomaly intervals as report rows: class, from, to (s from the
+    first frame), source address(es), events, what (identification/anomalies.py)."""
+    if not anomalies:
+        return []
+    t0 = anomalies.get("first_frame_s", 0.0)
+    rows = []
+    for cls, entry in anomalies["classes"].items():
+        for item in entry["intervals"]:
+            sources = item.get("source_address") or ", ".join(item.get("source_addresses", {}))
+            if item.get("distinct_source_addresses", 0) > len(item.get("source_addresses", {})):
+                sources += f" ... ({item['distinct_source_addresses']} addresses)"
+            rows.append((cls, round(item["start_s"] - t0, 1), round(item["end_s"] - t0, 1),
+                         sources, item["events"], entry["what"]))
+        if entry.get("intervals_not_listed"):
+            rows.append((cls, None, None, "", None,
+                         f"{entry['intervals_not_listed']} more intervals (counted in events)"))
+    return rows
 
 
 def _decoded_input(out: Path) -> str | None:
@@ -463,6 +487,9 @@ def render_html(out: Path, run: dict, title: str) -> str:
         counts = flatten(doc.get("counts") or {})
         if counts:
             parts.append(_table(counts, ("count", "value")))
+        if doc.get("anomalies"):
+            parts.append(_table(doc["anomalies"], ("attack or anomaly", "from s", "to s",
+                                                   "source address", "events", "what")))
         for plot in doc.get("plots") or []:
             if isinstance(plot, dict) and plot.get("file"):
                 parts.append(embedded_png(out, plot["file"], plot.get("title", plot["file"])))
