@@ -28,6 +28,9 @@ PGN_ADDRESS_CLAIMED = 60928
 PGN_TP_CM = 60416
 #: Transport protocol data transfer, TP.DT (J1939-21 §5.10.4), 0xEB00.
 PGN_TP_DT = 60160
+#: Vehicle Identification, VI (J1939-71 §5.3, PGN 65260, 0xFEEC): SPN 237, the VIN in ASCII
+#: delimited by '*', up to 200 characters, so usually sent by the transport protocol.
+PGN_VEHICLE_IDENTIFICATION = 65260
 #: Global (broadcast) destination address (J1939-21 §5.2.1.6).
 GLOBAL_ADDRESS = 0xFF
 #: Null address, source of "Cannot Claim Address" (J1939-81 §4.2.3).

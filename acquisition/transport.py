@@ -71,6 +71,22 @@ def tp_frame_mask(batch: FrameBatch) -> np.ndarray:
     return good & tp_mask(_pgn_of_tp_candidates(batch.arbitration_id))
 
 
+def bam_packets(pgn: int, payload: bytes) -> np.ndarray:
+    """The data of a BAM carrying ``payload`` (9 … 1785 bytes) of ``pgn``: row 0 the
+    TP.CM_BAM (§5.10.3.5: control 32, size, packets, 0xFF, the PGN), then the TP.DT packets
+    (§5.10.4: sequence number 1 …, 7 bytes each, the last one's unused bytes 0xFF); what an
+    originator sends to the global address, the inverse of :class:`TransportReassembler`."""
+    if not MIN_MESSAGE_SIZE <= len(payload) <= MAX_MESSAGE_SIZE:
+        raise ValueError(f"a BAM carries {MIN_MESSAGE_SIZE}-{MAX_MESSAGE_SIZE} bytes, "
+                         f"not {len(payload)}")
+    packets = -(-len(payload) // BYTES_PER_PACKET)
+    cm = (bytes([CM_BAM]) + len(payload).to_bytes(2, "little") + bytes([packets, 0xFF])
+          + int(pgn).to_bytes(3, "little"))
+    dts = b"".join(bytes([k + 1]) + payload[BYTES_PER_PACKET * k: BYTES_PER_PACKET * (k + 1)]
+                   .ljust(BYTES_PER_PACKET, b"\xff") for k in range(packets))
+    return np.frombuffer(cm + dts, np.uint8).reshape(packets + 1, 8)
+
+
 def _pgn_of_tp_candidates(ids: np.ndarray) -> np.ndarray:
     # TP.CM and TP.DT are PDU1, so their PGN is bits 8..25 with PS zeroed.
     return ((np.asarray(ids, dtype=np.uint32) >> 8) & (MAX_PGN & ~0xFF)).astype(np.uint32)

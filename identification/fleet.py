@@ -38,8 +38,9 @@ neighbours within its halo are unchanged is not decoded again; a vehicle with a 
 gets its delay fitted again and its files' phase 2 run again; a group whose members'
 points and settings are unchanged is not merged again. Bad files (corrupt, truncated) are
 reported in ``OUT/fleet.json`` with their name and reason; a file whose metadata names no
-vehicle (an imported log) is the vehicle its folder names, else its stem
-(:func:`vehicle_from_path`; ``vehicle_source`` says which).
+vehicle (an imported log) is named by its VIN, a ``--vehicle-from`` regex on its path, its
+engine controller's NAME, its folder or its stem, the first that names one
+(:mod:`identification.vehicle_id`; ``vehicle_source`` says which), never failed.
 
 Dask: ``dask.distributed`` (https://distributed.dask.org): a ``LocalCluster`` of worker
 processes, or any scheduler address (dask-jobqueue, dask-kubernetes). A worker that dies
@@ -132,43 +133,53 @@ def _guarded(path: str, work) -> dict:
     return result
 
 
-def vehicle_from_path(root: Path, path: Path) -> tuple[str, str]:
-    """The vehicle a file's place names when its metadata does not (an imported log, a
-    logger without ``--vehicle``): the folder under the fleet's root (``DIR/<vehicle>/…``),
-    else the file's stem; and which of the two it was."""
-    rel = Path(path).relative_to(root)
-    if len(rel.parts) > 1:
-        return rel.parts[0], "folder"
-    return rel.stem, "file name"
-
-
-def scan_file(path: str, fallback: tuple[str, str] | None = None) -> dict:
+def scan_file(path: str, places: dict[str, str], identify: dict, known: dict | None = None) -> dict:
     """What the plan needs of a file before any work (a cheap task: the summary's chunk
-    index): size, mtime, SHA-256, vehicle (the recording's metadata, else ``fallback`` =
-    (vehicle, where it came from), :func:`vehicle_from_path`) and where it came from, first
-    and last frame time."""
+    index): size, mtime, SHA-256 (``known``'s when its size and mtime are the same), first
+    and last frame time, and the vehicle: the first source of
+    :data:`identification.vehicle_id.SOURCES` that names one — the recording's metadata,
+    else the VIN and the engine's NAME from its first frames
+    (:func:`identification.vehicle_id.read_frame_ids`, ``identify`` = [fleet] with
+    ``transport``), else ``places`` (:func:`identification.vehicle_id.place_names`).
+    ``vehicle_source`` says which; ``vehicle_ids`` what the frames said; a file named by
+    its stem gets a ``vehicle_note``."""
     def work():
         from acquisition.mcap_format import read_metadata, sha256_file, summarize
+        from identification.vehicle_id import choose, read_frame_ids
 
         st = os.stat(path)
-        vehicle, source = vehicle_of(read_metadata(path)), "metadata"
-        if vehicle is None:
-            if fallback is None:
-                raise InputError("no vehicle in the recording's metadata (busmap.recording "
-                                 "vehicle)", path=path)
-            vehicle, source = fallback
         info = summarize(path)
         if not info["frames"]:
             why = [info["lost"].get(str(path)), (info["salvaged"].get(str(path)) or {}).get("text")]
             raise InputError("no CAN frames" + (f" ({'; '.join(w for w in why if w)})"
                                                 if info["truncated"] else ""), path=path)
-        sha = sha256_file(path)
+        found = {**places, "metadata": vehicle_of(read_metadata(path))}
+        ids = None
+        if not found["metadata"]:
+            ids = read_frame_ids(path, info["start_ns"], identify, identify["transport"])
+            found.update({"vin": ids["vin"], "engine name": ids["engine_name"]})
+        vehicle, source = choose(found)
+        same = known and known.get("size") == st.st_size and known.get("mtime_ns") == st.st_mtime_ns
+        sha = known["sha256"] if same and known.get("sha256") else sha256_file(path)
         return {"status": "scanned", "size": st.st_size, "mtime_ns": st.st_mtime_ns,
                 "sha256": sha, "id": sha[:16], "vehicle": vehicle, "vehicle_source": source,
+                "vehicle_ids": ids, "vehicle_note": _vehicle_note(source, ids, identify),
                 "date": utc_date(info["start_ns"]), "start_ns": info["start_ns"],
                 "end_ns": info["end_ns"]}
     st = os.stat(path)  # also for a bad file: it is not scanned again until it changes
     return {**_guarded(path, work), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def _vehicle_note(source: str, ids: dict | None, identify: dict) -> str | None:
+    """Why a file is named by its stem, or why the VIN its frames sent was not used."""
+    rejected = sorted(set((ids or {}).get("vin_rejected") or []))
+    why = f"; VI sent but rejected: {', '.join(rejected)}" if rejected else ""
+    if source == "file name":
+        return (f"no vehicle in its metadata, no VIN (PGN 65260) or claim of engine address "
+                f"0x{int(identify['engine_address']):02X} in its first "
+                f"{identify['identify_window_s']:g} s, no folder or --vehicle-from match: "
+                f"named by its file stem{why}")
+    return f"named by {source}{why}" if why and source != "vin" else None
 
 
 def halo_s(settings, decoded: Path) -> float:
@@ -754,6 +765,30 @@ def _drop_removed(out: Path, old: dict, new: dict) -> list[str]:
     return gone
 
 
+def _known_file(old: dict | None) -> dict | None:
+    """What a scan may reuse of a file's manifest entry: its SHA-256 with the size and
+    mtime it was hashed at."""
+    if not old or not old.get("sha256"):
+        return None
+    return {k: old.get(k) for k in ("size", "mtime_ns", "sha256")}
+
+
+def _drop_renamed(out: Path, old: dict, members) -> dict[str, dict]:
+    """Files now named another vehicle than in the last run (a ``--vehicle-from`` given
+    or changed, a folder renamed): their dataset files under the old vehicle removed, so
+    that phase 1 writes them under the new one. {rel: {"from": old, "to": new}}."""
+    renamed = {}
+    for r in members:
+        before = old["files"].get(r["rel"]) or {}
+        if not before.get("id") or before.get("vehicle") in (None, r["vehicle"]):
+            continue
+        hive = f"vehicle={partition_value(before['vehicle'])}/date={before.get('date')}"
+        for table in [*(before.get("tables") or []), "aligned"]:
+            (out / "dataset" / table / hive / f"{before['id']}.parquet").unlink(missing_ok=True)
+        renamed[r["rel"]] = {"from": before["vehicle"], "to": r["vehicle"]}
+    return renamed
+
+
 def _still_prepared(old: dict | None, neighbours: dict, file_settings: str) -> bool:
     """A file's phase 1 can be kept: same map-step settings, a part on disk, and on each
     side the neighbour whose edge it read unchanged — or, where it read none, no neighbour
@@ -828,10 +863,14 @@ def _map(client, fn, items, progress, label, out: Path, cfg, wire: dict, **kw) -
 
 
 def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bool = True,
-              progress=print) -> dict:
+              progress=print, vehicle_from: str | None = None) -> dict:
     """Process every recording under ``root`` on the Dask ``client`` into ``out``: scan,
     phase 1 per file (decode with the neighbours' edges, fuel-lag inputs), one fuel-lag fit
-    per vehicle, phase 2 per file (align with it, points), then the groups."""
+    per vehicle, phase 2 per file (align with it, points), then the groups.
+    ``vehicle_from``: a regex on a file's path naming its vehicle (default ``[fleet]
+    vehicle_from``; :mod:`identification.vehicle_id`)."""
+    from identification.vehicle_id import SOURCES, compile_vehicle_from, place_names
+
     started = time.perf_counter()
     root, out = Path(root), Path(out)
     cfg = settings.section("fleet")
@@ -848,26 +887,30 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
     t_map = time.perf_counter()
     wire: dict = {}
 
-    # scan: size, mtime, sha, vehicle, time span (kept for files whose size and mtime hold)
+    # scan: size, mtime, sha, vehicle, time span; kept for a file (a failed one too) whose
+    # size and mtime hold and that was named the way files are named now
+    pattern = compile_vehicle_from(cfg["vehicle_from"] if vehicle_from is None else vehicle_from)
+    identify = {k: cfg[k] for k in ("identify_window_s", "engine_address", "vin_min_chars")}
+    identify["transport"] = dict(settings.section("decode.transport"))
+    naming = _key(pattern.pattern if pattern else None, identify)
     entries, to_scan = {}, []
     for f in files:
         rel = str(f.relative_to(root))
         old = manifest["files"].get(rel)
         st = f.stat()
-        # a file once failed for naming no vehicle is scanned again: its place names one now
-        failed_for_good = old is not None and old.get("status") == "failed" \
-            and "no vehicle in the recording's metadata" not in (old.get("reason") or "")
         if old and old.get("size") == st.st_size and old.get("mtime_ns") == st.st_mtime_ns \
-                and (old.get("sha256") or failed_for_good):
+                and old.get("naming") == naming:
             entries[rel] = dict(old)
         else:
             to_scan.append(f)
-    scan_args = [(str(f.resolve()), vehicle_from_path(root, f)) for f in to_scan]
+    scan_args = [(str(f.resolve()), place_names(root, f, pattern), identify,
+                  _known_file(manifest["files"].get(str(f.relative_to(root)))))
+                 for f in to_scan]
     scans = client.gather(client.map(scan_file, *zip(*scan_args), pure=False,
                                      retries=int(cfg["retries"]))) if to_scan else []
     _count_wire(wire, "scan", scan_args, scans)
     for f, res in zip(to_scan, scans):
-        entries[str(f.relative_to(root))] = res
+        entries[str(f.relative_to(root))] = {**res, "naming": naming}
     for rel, r in entries.items():
         r["rel"], r["path"], r["path_abs"] = rel, rel, str((root / rel).resolve())
 
@@ -885,10 +928,12 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
     chains = {}
     for members in vehicles.values():
         chains.update(_chains(members))
+    renamed = _drop_renamed(out, manifest, by_id.values())
 
     # phase 1: decode with the neighbours' edges (only files new or whose neighbours changed)
     todo = [r for r in by_id.values()
-            if not _still_prepared(manifest["files"].get(r["rel"]), chains[r["rel"]], file_settings)]
+            if r["rel"] in renamed or not _still_prepared(manifest["files"].get(r["rel"]),
+                                                          chains[r["rel"]], file_settings)]
     new_files = [r for r in todo if r["rel"] in {str(f.relative_to(root)) for f in to_scan}]
     for r in todo:  # attempts of this run only
         shutil.rmtree(out / "attempts" / path_key(r["path_abs"]), ignore_errors=True)
@@ -898,7 +943,8 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
     items = []
     for r in todo:
         nb = chains[r["rel"]]
-        key = _key(file_settings, r["sha256"], *[(nb[s] or {}).get("sha256") for s in nb])
+        key = _key(file_settings, r["vehicle"], r["sha256"],
+                   *[(nb[s] or {}).get("sha256") for s in nb])
         items.append((r, nb["before"], nb["after"], str(out.resolve()), config, key))
     for (r, *_), res in zip(items, _map(client, prepare_file, items, progress, "files", out, cfg, wire)):
         res["attempts"] = attempts(out, r["path_abs"])
@@ -958,8 +1004,8 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
         m.update(status=res["status"], reason=res.get("reason"), rows=res.get("rows", 0),
                  stages=res.get("stages", m.get("stages")), settings_key=res.get("settings_key"))
     map_s = time.perf_counter() - t_map
-    keep = ("path", "size", "mtime_ns", "sha256", "id", "vehicle", "vehicle_source", "date",
-            "status", "reason",
+    keep = ("path", "size", "mtime_ns", "sha256", "id", "vehicle", "vehicle_source",
+            "vehicle_ids", "vehicle_note", "naming", "date", "status", "reason",
             "part", "frames", "rows", "start_ns", "end_ns", "stages", "notes", "prepared",
             "settings_key", "own_s", "halo_s", "tables")
     for rel, r in entries.items():  # a duplicate has its original's outcome
@@ -1018,16 +1064,22 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
         "partial": [{"file": rel, "reason": r.get("reason")} for rel, r in results.items()
                     if r["status"] == "partial"],
         "notes": [{"file": rel, "note": n} for rel, r in results.items()
-                  for n in r.get("notes") or []],
+                  for n in [*(r.get("notes") or []), r.get("vehicle_note")] if n],
         "retried": [{"file": r["rel"], "attempts": r["attempts"], "worker": r.get("worker")}
                     for r in todo if r.get("attempts", 1) > 1],
         "duplicates": duplicates, "removed": removed,
         "vehicles": {v: len(m) for v, m in sorted(vehicles.items())},
-        # files whose metadata names no vehicle (imported logs): the vehicle their place names
-        "vehicle_from_place": [{"file": rel, "vehicle": r.get("vehicle"),
-                                "from": r.get("vehicle_source")}
-                               for rel, r in sorted(results.items())
-                               if r.get("vehicle_source") not in (None, "metadata")],
+        # which source named the files (identification/vehicle_id.py SOURCES), and each
+        # file whose metadata named none (imported logs) with what its frames said
+        "vehicle_sources": {s: n for s in SOURCES if (n := sum(
+            r.get("vehicle_source") == s for r in results.values()))},
+        "vehicle_named_by": [{"file": rel, "vehicle": r.get("vehicle"),
+                              "from": r.get("vehicle_source"),
+                              **{k: v for k, v in (r.get("vehicle_ids") or {}).items()
+                                 if k in ("vin", "engine_name") and v}}
+                             for rel, r in sorted(results.items())
+                             if r.get("vehicle_source") not in (None, "metadata")],
+        "renamed": [{"file": rel, **change} for rel, change in sorted(renamed.items())],
         "fuel_lag": {v: lags[v]["fuel_lag"]["delay_s"] for v in sorted(lags)},
         "fuel_lag_refitted": [v for v, _, _ in fits],
         "series": {s: sorted({m["vehicle"] for m in ms}) for s, ms in sorted(series.items())},

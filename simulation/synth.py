@@ -42,7 +42,9 @@ from pathlib import Path
 import numpy as np
 
 from acquisition.frames import FLAG_EXTENDED, FrameBatch
-from acquisition.j1939 import PGN_ADDRESS_CLAIMED, PGN_TP_CM, PGN_TP_DT, make_ids
+from acquisition.j1939 import (PGN_ADDRESS_CLAIMED, PGN_TP_CM, PGN_TP_DT,
+                               PGN_VEHICLE_IDENTIFICATION, make_ids)
+from acquisition.transport import bam_packets
 from simulation.auxiliaries import fan_speed_rpm
 from simulation.j1939_encode import DatabaseEncoder, MessageEncoder
 from simulation.route import Route
@@ -704,6 +706,7 @@ def synthesize(sim, bus, route: Route, cfg: dict, *, seed: int, noise: bool = Tr
         out.frames_per_message[name] = len(t)
     out.ec1 = _add_ec1_bam(frames, enc["EC1"], bus, cfg, end_s, send="EC1" not in omit)
     _add_address_claims(frames, cfg)
+    _add_vehicle_identification(frames, cfg, end_s)
     out.silent_frames = _add_other_nodes(frames, enc, cfg, rng, end_s)
     out.frames = frames.batch()
     return out
@@ -781,10 +784,20 @@ def _add_ec1_bam(frames: _Frames, enc: MessageEncoder, bus, cfg: dict, end_s: fl
     return {"values": values, "payload_hex": payload.hex(), "broadcasts": int(len(starts))}
 
 
-def ecu_name(sa: int, function: int) -> int:
-    """A J1939-81 NAME: identity number from the address, a made-up manufacturer code
-    (123), the function, industry group 0, arbitrary-address capable."""
-    return (1000 + sa) | (123 << 21) | (function << 40) | (1 << 63)
+def ecu_name(sa: int, function: int, serial: int = 0) -> int:
+    """A J1939-81 NAME: identity number (21 bits) from the address and the vehicle's
+    ``serial`` (each ECU of a real bus has its own serial number, so no two buses share a
+    NAME), a made-up manufacturer code (123), the function, industry group 0,
+    arbitrary-address capable."""
+    identity = (1000 + sa + 256 * serial) & 0x1FFFFF
+    return identity | (123 << 21) | (function << 40) | (1 << 63)
+
+
+def vehicle_serial(vehicle: str) -> int:
+    """A stable number 0 … 8191 of a vehicle id (its ECUs' serial numbers, :func:`ecu_name`)."""
+    import zlib
+
+    return zlib.crc32(str(vehicle).encode()) % 8192
 
 
 def _add_address_claims(frames: _Frames, cfg: dict) -> None:
@@ -795,9 +808,32 @@ def _add_address_claims(frames: _Frames, cfg: dict) -> None:
         if sa in seen:  # one claim per address
             continue
         seen.add(sa)
-        name = ecu_name(sa, NAME_FUNCTIONS[key])
+        name = ecu_name(sa, NAME_FUNCTIONS[key], vehicle_serial(cfg.get("vehicle", "")))
         frames.add(frames.quantise(np.array([0.01 + 0.03 * i])), PGN_ADDRESS_CLAIMED, sa,
                    np.frombuffer(int(name).to_bytes(8, "little"), np.uint8)[None, :])
+
+
+def _add_vehicle_identification(frames: _Frames, cfg: dict, end_s: float) -> int:
+    """VI (PGN 65260, J1939-71 SPN 237: the VIN in ASCII, '*'-delimited) from the
+    instrument cluster (``cab_sa``; the engine's BAMs carry EC1), at 0.5 s and every
+    ``vi_period_s``, as a BAM when longer than 8 bytes (J1939-21 §5.10.3.5), else one
+    frame padded with 0xFF; nothing when ``cfg["vin"]`` is empty. Returns the broadcasts."""
+    vin = str(cfg.get("vin") or "")
+    if not vin:
+        return 0
+    payload = vin.encode("ascii") + b"*"
+    starts = frames.quantise(np.arange(0.5, end_s - 1.0, float(cfg["vi_period_s"])))
+    sa = cfg["cab_sa"]
+    if len(payload) <= 8:
+        row = np.frombuffer(payload.ljust(8, b"\xff"), np.uint8)
+        frames.add(starts, PGN_VEHICLE_IDENTIFICATION, sa, np.tile(row, (len(starts), 1)))
+        return int(len(starts))
+    rows = bam_packets(PGN_VEHICLE_IDENTIFICATION, payload)
+    frames.add(starts, PGN_TP_CM, sa, np.tile(rows[0], (len(starts), 1)), 7)
+    gaps = cfg["bam_packet_gap_s"] * np.arange(1, len(rows))
+    frames.add(frames.quantise((starts[:, None] + gaps[None, :]).ravel()), PGN_TP_DT, sa,
+               np.tile(rows[1:], (len(starts), 1)), 7)
+    return int(len(starts))
 
 
 def _add_other_nodes(frames: _Frames, enc: DatabaseEncoder, cfg: dict, rng, end_s: float) -> int:

@@ -59,6 +59,10 @@ def synth_command(sub) -> None:
                         "passengers_max")
     p.add_argument("--vehicle", default=None,
                    help="vehicle id in the recording's metadata (default [synth] vehicle)")
+    p.add_argument("--vin", default=None,
+                   help="a VIN the bus sends as VI (PGN 65260, SPN 237; by BAM when over 7 "
+                        "characters), as imported logs without metadata are named by; "
+                        "default [synth] vin (none)")
     p.add_argument("--start-ns", type=int, default=None, metavar="NS",
                    help="epoch of the first frame, ns (default [synth] start_ns)")
     p.set_defaults(func=run)
@@ -102,6 +106,11 @@ def run(args) -> int:
         cfg["vehicle"] = args.vehicle
     if args.start_ns is not None:
         cfg["start_ns"] = args.start_ns
+    if args.vin is not None:
+        if not args.vin.isascii() or not args.vin.isprintable() or "*" in args.vin:
+            raise BusmapError(f"--vin {args.vin!r}: printable ASCII without '*' (SPN 237's "
+                              "delimiter)")
+        cfg["vin"] = args.vin
     if args.passengers is not None:
         if args.passengers < 0:
             raise BusmapError(f"--passengers must be 0 or more, not {args.passengers}")
