@@ -910,7 +910,11 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
                                      retries=int(cfg["retries"]))) if to_scan else []
     _count_wire(wire, "scan", scan_args, scans)
     for f, res in zip(to_scan, scans):
-        entries[str(f.relative_to(root))] = {**res, "naming": naming}
+        rel = str(f.relative_to(root))
+        # the same bytes scanned again (touched, or named anew): what was made of them holds
+        old = manifest["files"].get(rel) or {}
+        same = res["status"] != "failed" and old.get("sha256") == res.get("sha256")
+        entries[rel] = {**(old if same else {}), **res, "naming": naming}
     for rel, r in entries.items():
         r["rel"], r["path"], r["path_abs"] = rel, rel, str((root / rel).resolve())
 

@@ -474,31 +474,101 @@ def test_corrupt_and_truncated_files_are_reported(fleet_dir, client, settings):
     assert {f["file"] for f in again["failed"]} == set(failed)
 
 
-def test_files_without_a_vehicle_are_named_by_their_place(fleet_dir, client, settings):
-    """An imported log has no vehicle in its metadata: it is the vehicle of its folder
-    (DIR/<vehicle>/...), else of its file stem, and fleet.json says which; none fails."""
-    from acquisition.mcap_format import McapFrameWriter, iter_batches, read_metadata
-    from identification.fleet import run_fleet
+#: The VIN of the VI-sending drive of the imported-logs test (ISO 3779, 17 characters).
+VIN = "YS2K4X20001857341"
 
-    base, root, _ = fleet_dir
-    bare = base / "bare"
-    (bare / "bus-77").mkdir(parents=True)
-    for src, dest in ((root / "city-a" / "day0.mcap", bare / "bus-77" / "monday.mcap"),
-                      (root / "artic-b" / "day0.mcap", bare / "loose-log.mcap")):
-        with McapFrameWriter(dest) as writer:  # what `busmap import` writes without --vehicle
-            for batch in iter_batches(src):
-                writer.write(batch)
-        assert not (read_metadata(dest).get("busmap.recording") or {}).get("vehicle")
-    report = run_fleet(bare, base / "bare-out", client, settings, groups=False,
+
+def _import_log(src: Path, dest: Path, scratch: Path, **span) -> None:
+    """What a user brings from another logger: ``src``'s frames (of ``span``) as candump -L
+    text, read back by ``busmap import`` without --vehicle (no vehicle in the metadata)."""
+    import argparse
+
+    from acquisition.commands import run_import
+    from acquisition.formats import write_frames
+    from acquisition.mcap_format import iter_batches
+
+    log = scratch / (dest.stem + ".log")
+    write_frames(log, iter_batches(src, **span), fmt="candump")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    run_import(argparse.Namespace(inputs=[str(log)], output=str(dest), format=None, bus=None,
+                                  vehicle=None, strict=False))
+
+
+@pytest.fixture(scope="session")
+def imported_fleet(fleet_dir, run_cache, tmp_path_factory):
+    """A folder of imported logs: a VI-sending bus logged as two rotated files, a city12
+    bus (its engine claims address 0x00) and two artic18 buses (engine at 0x01: no engine
+    NAME), in vehicle folders and flat."""
+    import runcache
+    from acquisition.mcap_format import summarize
+
+    _, root, _ = fleet_dir
+    vin_rec = run_cache.get(runcache.synth_recipe(
+        "fleet-vin", "--minutes", 4, "--seed", 46, "--vin", VIN, "--vehicle", "vin-bus",
+        "--bus", runcache.bus_file("city12"))) / "recording.mcap"
+    base = tmp_path_factory.mktemp("imported")
+    bare, scratch = base / "fleet", base / "logs"
+    scratch.mkdir()
+    info = summarize(vin_rec)
+    cut = (info["start_ns"] + info["end_ns"]) // 2
+    _import_log(vin_rec, bare / "depot" / "vin-a.mcap", scratch, end_ns=cut)
+    _import_log(vin_rec, bare / "depot" / "vin-b.mcap", scratch, start_ns=cut)
+    _import_log(root / "city-a" / "day0.mcap", bare / "bus-77" / "monday.mcap", scratch)
+    _import_log(root / "artic-b" / "day0.mcap", bare / "bus-88" / "evening.mcap", scratch)
+    _import_log(root / "artic-a" / "day0.mcap", bare / "loose-log.mcap", scratch)
+    return base, bare
+
+
+def test_imported_logs_are_named_without_metadata(imported_fleet, client, settings):
+    """No file has a vehicle in its metadata: every one is processed, the VIN-bearing
+    bus's two files are one vehicle, its VIN; the others are named by the engine's NAME,
+    their folder or their stem (with a note); fleet.json says which source named each."""
+    from acquisition.mcap_format import read_metadata
+    from identification.fleet import run_fleet
+    from simulation.synth import ecu_name, vehicle_serial
+    from identification.vehicle_id import engine_name_id
+
+    base, bare = imported_fleet
+    files = sorted(str(p.relative_to(bare)) for p in bare.rglob("*.mcap"))
+    assert not any((read_metadata(bare / f).get("busmap.recording") or {}).get("vehicle")
+                   for f in files)
+    report = run_fleet(bare, base / "out", client, settings, groups=False,
                        progress=lambda line: None)
     assert report["failed"] == [], report["failed"]
-    assert report["vehicles"] == {"bus-77": 1, "loose-log": 1}
-    on_disk = json.loads((base / "bare-out" / "fleet.json").read_text())
-    assert on_disk["vehicle_from_place"] == [
-        {"file": "bus-77/monday.mcap", "vehicle": "bus-77", "from": "folder"},
+    assert report["files"]["processed"] == report["files"]["total"] == len(files) == 5
+    assert report["files"]["ok"] + report["files"]["partial"] == 5
+    engine = engine_name_id(ecu_name(0x00, 0, vehicle_serial("city-a")))  # city-a's engine
+    assert report["vehicles"] == {VIN: 2, engine: 1, "bus-88": 1, "loose-log": 1}
+    assert report["vehicle_sources"] == {"vin": 2, "engine name": 1, "folder": 1, "file name": 1}
+    assert report["vehicle_named_by"] == [
+        {"file": "bus-77/monday.mcap", "vehicle": engine, "from": "engine name",
+         "engine_name": engine},
+        {"file": "bus-88/evening.mcap", "vehicle": "bus-88", "from": "folder"},
+        {"file": "depot/vin-a.mcap", "vehicle": VIN, "from": "vin", "vin": VIN,
+         "engine_name": engine_name_id(ecu_name(0x00, 0, vehicle_serial("vin-bus")))},
+        {"file": "depot/vin-b.mcap", "vehicle": VIN, "from": "vin", "vin": VIN},
         {"file": "loose-log.mcap", "vehicle": "loose-log", "from": "file name"}]
-    manifest = json.loads((base / "bare-out" / "manifest.json").read_text())["files"]
-    assert {f["vehicle_source"] for f in manifest.values()} == {"folder", "file name"}
+    notes = [n for n in report["notes"] if n["file"] == "loose-log.mcap"]
+    assert len(notes) == 1 and "named by its file stem" in notes[0]["note"], report["notes"]
+    # the VIN's two rotated files are one vehicle's chain: the second read the first's edge
+    manifest = json.loads((base / "out" / "manifest.json").read_text())["files"]
+    assert manifest["depot/vin-b.mcap"]["prepared"]["edges"]["before"]["frames"] > 0
+    assert {rel: f["vehicle_source"] for rel, f in manifest.items()} == {
+        r["file"]: r["from"] for r in report["vehicle_named_by"]}
+    on_disk = json.loads((base / "out" / "fleet.json").read_text())
+    assert on_disk["vehicle_named_by"] == report["vehicle_named_by"]
+
+    # --vehicle-from: beats the engine NAME and the folder, not the VIN; a renamed file
+    # moves in the dataset, and only it is decoded again
+    monday = manifest["bus-77/monday.mcap"]["id"]
+    again = run_fleet(bare, base / "out", client, settings, groups=False,
+                      progress=lambda line: None, vehicle_from=r"(?P<vehicle>bus-\d+)/")
+    assert again["vehicles"] == {VIN: 2, "bus-77": 1, "bus-88": 1, "loose-log": 1}
+    assert again["vehicle_sources"] == {"vin": 2, "regex": 2, "file name": 1}
+    assert again["renamed"] == [{"file": "bus-77/monday.mcap", "from": engine, "to": "bus-77"}]
+    assert again["steps"]["scanned"] == 5 and again["steps"]["decoded"] == 1, again["steps"]
+    held = {p.parent.parent.name for p in (base / "out" / "dataset").rglob(f"{monday}.parquet")}
+    assert held == {"vehicle=bus-77"}, held
 
 
 def _rewrite_small_chunks(src: Path, dest: Path) -> None:
@@ -518,3 +588,7 @@ def test_cli_errors_are_one_line(tmp_path):
     (tmp_path / "empty").mkdir()
     res = busmap("fleet", tmp_path / "empty", "-o", tmp_path / "o", "--workers", "1", check=False)
     assert res.returncode == 2 and "no recording" in res.stderr, res.stderr[-500:]
+    res = busmap("fleet", tmp_path / "empty", "-o", tmp_path / "o", "--vehicle-from", "(bus",
+                 check=False)
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr[-500:]
+    assert "--vehicle-from '(bus': not a regular expression" in res.stderr, res.stderr
