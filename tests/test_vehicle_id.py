@@ -210,6 +210,12 @@ def test_scan_file_takes_the_first_source_and_says_which(tmp_path):
             assert "named by its file stem" in res["vehicle_note"], res["vehicle_note"]
         else:
             assert res["vehicle_note"] is None, (rel, res["vehicle_note"])
+    # a placeholder VIN is not used, and the note says why
+    res = scan_file(str(_mcap(root / "dir/f.mcap", _frames(vin="0" * 17, claims=()))),
+                    {"file name": "f", "folder": "dir"}, identify)
+    assert (res["vehicle"], res["vehicle_source"]) == ("dir", "folder")
+    assert res["vehicle_note"].startswith("named by folder; VI sent but rejected: '000")
+    assert "one character repeated" in res["vehicle_note"]
     # the SHA-256 of the last scan is reused while size and mtime hold, else computed
     path = str(root / "e.mcap")
     first = scan_file(path, {"file name": "e"}, identify)
