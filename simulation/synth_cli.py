@@ -107,10 +107,8 @@ def run(args) -> int:
     if args.start_ns is not None:
         cfg["start_ns"] = args.start_ns
     if args.vin is not None:
-        if not args.vin.isascii() or not args.vin.isprintable() or "*" in args.vin:
-            raise BusmapError(f"--vin {args.vin!r}: printable ASCII without '*' (SPN 237's "
-                              "delimiter)")
         cfg["vin"] = args.vin
+    check_vin(cfg["vin"])
     if args.passengers is not None:
         if args.passengers < 0:
             raise BusmapError(f"--passengers must be 0 or more, not {args.passengers}")
@@ -142,6 +140,14 @@ def run(args) -> int:
              write_log=False if args.no_log else None, extra_truth=extra,
              effect_runs=bool(cfg["effect_fuel"]) and not args.no_effect_fuel)
     return 0
+
+
+def check_vin(vin: str) -> None:
+    """A VIN VI can carry (SPN 237, J1939-71): printable ASCII, at most 200 characters,
+    without its '*' delimiter."""
+    if len(vin) > 200 or not vin.isascii() or not vin.isprintable() or "*" in vin:
+        raise BusmapError(f"--vin / [synth] vin {vin!r}: printable ASCII without '*' (SPN "
+                          f"237's delimiter), at most 200 characters")
 
 
 def random_bus(args, settings, cfg) -> tuple[Path, dict]:

@@ -241,3 +241,13 @@ def test_synth_sends_the_vin_by_bam_and_names_ecus_per_vehicle():
     fields = parse_names(np.array([list(a.to_bytes(8, "little")), list(b.to_bytes(8, "little"))],
                                   np.uint8))
     assert a != b and list(fields["function"]) == [0, 0] and list(fields["manufacturer_code"]) == [123, 123]
+
+
+def test_synth_refuses_a_vin_vi_cannot_carry(tmp_path, capsys):
+    from acquisition.cli import main
+
+    for vin in ("ABC*DEFGH", "X" * 201, "WDB9066331S12345\u00e9"):
+        assert main(["synth", "-o", str(tmp_path / "s"), "--vin", vin]) == 2
+        err = capsys.readouterr().err
+        assert "printable ASCII without '*'" in err and "Traceback" not in err, err
+    assert not (tmp_path / "s").exists()
