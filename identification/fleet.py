@@ -141,11 +141,12 @@ def scan_file(path: str, places: dict[str, str], identify: dict, known: dict | N
     else the VIN and the engine's NAME from its first frames
     (:func:`identification.vehicle_id.read_frame_ids`, ``identify`` = [fleet] with
     ``transport``), else ``places`` (:func:`identification.vehicle_id.place_names`).
-    ``vehicle_source`` says which; ``vehicle_ids`` what the frames said; a file named by
-    its stem gets a ``vehicle_note``."""
+    ``vehicle_source`` says which (``vehicle_own`` keeps it for
+    :func:`identification.vehicle_id.link`); ``vehicle_ids`` what the frames said; a file
+    named by its stem gets a ``vehicle_note``."""
     def work():
         from acquisition.mcap_format import read_metadata, sha256_file, summarize
-        from identification.vehicle_id import choose, read_frame_ids
+        from identification.vehicle_id import choose, place_of, read_frame_ids
 
         st = os.stat(path)
         info = summarize(path)
@@ -163,6 +164,7 @@ def scan_file(path: str, places: dict[str, str], identify: dict, known: dict | N
         sha = known["sha256"] if same and known.get("sha256") else sha256_file(path)
         return {"status": "scanned", "size": st.st_size, "mtime_ns": st.st_mtime_ns,
                 "sha256": sha, "id": sha[:16], "vehicle": vehicle, "vehicle_source": source,
+                "vehicle_own": [vehicle, source], "vehicle_place": place_of(places),
                 "vehicle_ids": ids, "vehicle_note": _vehicle_note(source, ids, identify),
                 "date": utc_date(info["start_ns"]), "start_ns": info["start_ns"],
                 "end_ns": info["end_ns"]}
@@ -869,7 +871,7 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
     per vehicle, phase 2 per file (align with it, points), then the groups.
     ``vehicle_from``: a regex on a file's path naming its vehicle (default ``[fleet]
     vehicle_from``; :mod:`identification.vehicle_id`)."""
-    from identification.vehicle_id import SOURCES, compile_vehicle_from, place_names
+    from identification.vehicle_id import SOURCES, compile_vehicle_from, link, place_names
 
     started = time.perf_counter()
     root, out = Path(root), Path(out)
@@ -917,6 +919,8 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
         entries[rel] = {**(old if same else {}), **res, "naming": naming}
     for rel, r in entries.items():
         r["rel"], r["path"], r["path_abs"] = rel, rel, str((root / rel).resolve())
+    # every run, on the files' own naming: a new file may name its place-mates
+    link([r for r in entries.values() if r["status"] != "failed"])
 
     by_id, duplicates = {}, []
     for rel, r in sorted(entries.items()):
@@ -1009,7 +1013,8 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
                  stages=res.get("stages", m.get("stages")), settings_key=res.get("settings_key"))
     map_s = time.perf_counter() - t_map
     keep = ("path", "size", "mtime_ns", "sha256", "id", "vehicle", "vehicle_source",
-            "vehicle_ids", "vehicle_note", "naming", "date", "status", "reason",
+            "vehicle_via", "vehicle_own", "vehicle_place", "vehicle_ids", "vehicle_note",
+            "naming", "date", "status", "reason",
             "part", "frames", "rows", "start_ns", "end_ns", "stages", "notes", "prepared",
             "settings_key", "own_s", "halo_s", "tables")
     for rel, r in entries.items():  # a duplicate has its original's outcome
@@ -1079,6 +1084,7 @@ def run_fleet(root: str | Path, out: str | Path, client, settings, *, groups: bo
             r.get("vehicle_source") == s for r in results.values()))},
         "vehicle_named_by": [{"file": rel, "vehicle": r.get("vehicle"),
                               "from": r.get("vehicle_source"),
+                              **({"via": r["vehicle_via"]} if r.get("vehicle_via") else {}),
                               **{k: v for k, v in (r.get("vehicle_ids") or {}).items()
                                  if k in ("vin", "engine_name") and v}}
                              for rel, r in sorted(results.items())

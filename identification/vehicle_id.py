@@ -17,16 +17,24 @@ further once a VIN and the engine's claim are found):
 
 From the file's place under the fleet's folder: ``--vehicle-from REGEX`` (``[fleet]
 vehicle_from``) on its path, the folder (``DIR/<vehicle>/…``), the file stem.
+
+Then :func:`link` names a bus's files alike where only some of them hold its claim or VI
+(a logger's files rotated mid-drive): a file named by its place takes what its
+place-mates' frames agree on, an engine NAME tied to one VIN takes the VIN.
 """
 from __future__ import annotations
 
 import re
+from collections import defaultdict
 from pathlib import Path
 
 from acquisition.errors import BusmapError
 
 #: Where a file's vehicle comes from, first to last: the first that names one wins.
 SOURCES = ("metadata", "vin", "regex", "engine name", "folder", "file name")
+#: The sources a file's frames give, and the places whose files :func:`link` lends them to.
+FRAME_SOURCES = ("vin", "engine name")
+PLACE_SOURCES = ("regex", "folder")
 #: SPN 237's delimiter and its longest length (J1939-71).
 VIN_DELIMITER = b"*"
 VIN_MAX_CHARS = 200
@@ -150,3 +158,43 @@ def place_names(root: Path, path: Path, pattern: re.Pattern | None) -> dict[str,
 def choose(found: dict[str, str | None]) -> tuple[str, str]:
     """(vehicle, source): the first of :data:`SOURCES` that ``found`` names."""
     return next((found[s], s) for s in SOURCES if found.get(s))
+
+
+def place_of(places: dict[str, str]) -> list[str] | None:
+    """[source, name] of the place a file shares with its place-mates (:func:`link`): the
+    regex's match, else the folder; None for a file directly under the fleet's folder."""
+    return next(([s, places[s]] for s in PLACE_SOURCES if places.get(s)), None)
+
+
+def link(files: list[dict]) -> None:
+    """Name the files of a bus that its frames name only in some of them (a file rotated
+    mid-drive, after the power-on address claims and between two VIs) as the rest: an
+    engine NAME that files with a VIN tie to exactly one VIN is that VIN; a file named by
+    its place (:data:`PLACE_SOURCES`) whose place-mates' frames name exactly one vehicle
+    is that vehicle. From each scanned file's own naming (``vehicle_own`` [vehicle,
+    source], ``vehicle_place``, ``vehicle_ids``) sets ``vehicle``, ``vehicle_source`` and
+    ``vehicle_via`` (the source that lent it, or None), so a new file can change it."""
+    files = [f for f in files if f.get("vehicle_own")]
+    for f in files:
+        (f["vehicle"], f["vehicle_source"]), f["vehicle_via"] = f["vehicle_own"], None
+    vins = defaultdict(set)
+    for f in files:
+        ids = f.get("vehicle_ids") or {}
+        if ids.get("vin") and ids.get("engine_name"):
+            vins[ids["engine_name"]].add(ids["vin"])
+    for f in files:
+        if f["vehicle_source"] == "engine name" and len(vins.get(f["vehicle"], ())) == 1:
+            _lend(f, next(iter(vins[f["vehicle"]])), "vin")
+    mates = defaultdict(dict)
+    for f in files:
+        if f["vehicle_source"] in FRAME_SOURCES and f.get("vehicle_place"):
+            mates[tuple(f["vehicle_place"])][f["vehicle"]] = f["vehicle_source"]
+    for f in files:
+        named = mates.get(tuple(f.get("vehicle_place") or ()), {})
+        if f["vehicle_source"] in PLACE_SOURCES and len(named) == 1:
+            _lend(f, *next(iter(named.items())))
+
+
+def _lend(f: dict, vehicle: str, source: str) -> None:
+    f["vehicle_via"] = f["vehicle_source"]
+    f["vehicle"], f["vehicle_source"] = vehicle, source

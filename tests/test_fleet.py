@@ -496,9 +496,9 @@ def _import_log(src: Path, dest: Path, scratch: Path, **span) -> None:
 
 @pytest.fixture(scope="session")
 def imported_fleet(fleet_dir, run_cache, tmp_path_factory):
-    """A folder of imported logs: a VI-sending bus logged as two rotated files, a city12
-    bus (its engine claims address 0x00) and two artic18 buses (engine at 0x01: no engine
-    NAME), in vehicle folders and flat."""
+    """A folder of imported logs: a VI-sending bus and a city12 bus (its engine claims
+    address 0x00 at power-on) each logged as two rotated files, two artic18 buses (engine
+    at 0x01: no engine NAME), in vehicle folders and flat."""
     import runcache
     from acquisition.mcap_format import summarize
 
@@ -513,7 +513,12 @@ def imported_fleet(fleet_dir, run_cache, tmp_path_factory):
     cut = (info["start_ns"] + info["end_ns"]) // 2
     _import_log(vin_rec, bare / "depot" / "vin-a.mcap", scratch, end_ns=cut)
     _import_log(vin_rec, bare / "depot" / "vin-b.mcap", scratch, start_ns=cut)
-    _import_log(root / "city-a" / "day0.mcap", bare / "bus-77" / "monday.mcap", scratch)
+    city = summarize(root / "city-a" / "day0.mcap")  # logged as two: claims in the first
+    cut = (city["start_ns"] + city["end_ns"]) // 2
+    _import_log(root / "city-a" / "day0.mcap", bare / "bus-77" / "monday.mcap", scratch,
+                end_ns=cut)
+    _import_log(root / "city-a" / "day0.mcap", bare / "bus-77" / "monday-late.mcap", scratch,
+                start_ns=cut)
     _import_log(root / "artic-b" / "day0.mcap", bare / "bus-88" / "evening.mcap", scratch)
     _import_log(root / "artic-a" / "day0.mcap", bare / "loose-log.mcap", scratch)
     return base, bare
@@ -521,8 +526,9 @@ def imported_fleet(fleet_dir, run_cache, tmp_path_factory):
 
 def test_imported_logs_are_named_without_metadata(imported_fleet, client, settings):
     """No file has a vehicle in its metadata: every one is processed, the VIN-bearing
-    bus's two files are one vehicle, its VIN; the others are named by the engine's NAME,
-    their folder or their stem (with a note); fleet.json says which source named each."""
+    bus's two files are one vehicle, its VIN; the others are named by the engine's NAME
+    (the city bus's second file, without the claims, by its folder-mate's), their folder
+    or their stem (with a note); fleet.json says which source named each."""
     from acquisition.mcap_format import read_metadata
     from identification.fleet import run_fleet
     from simulation.synth import ecu_name, vehicle_serial
@@ -535,12 +541,14 @@ def test_imported_logs_are_named_without_metadata(imported_fleet, client, settin
     report = run_fleet(bare, base / "out", client, settings, groups=False,
                        progress=lambda line: None)
     assert report["failed"] == [], report["failed"]
-    assert report["files"]["processed"] == report["files"]["total"] == len(files) == 5
-    assert report["files"]["ok"] + report["files"]["partial"] == 5
+    assert report["files"]["processed"] == report["files"]["total"] == len(files) == 6
+    assert report["files"]["ok"] + report["files"]["partial"] == 6
     engine = engine_name_id(ecu_name(0x00, 0, vehicle_serial("city-a")))  # city-a's engine
-    assert report["vehicles"] == {VIN: 2, engine: 1, "bus-88": 1, "loose-log": 1}
-    assert report["vehicle_sources"] == {"vin": 2, "engine name": 1, "folder": 1, "file name": 1}
+    assert report["vehicles"] == {VIN: 2, engine: 2, "bus-88": 1, "loose-log": 1}
+    assert report["vehicle_sources"] == {"vin": 2, "engine name": 2, "folder": 1, "file name": 1}
     assert report["vehicle_named_by"] == [
+        {"file": "bus-77/monday-late.mcap", "vehicle": engine, "from": "engine name",
+         "via": "folder"},
         {"file": "bus-77/monday.mcap", "vehicle": engine, "from": "engine name",
          "engine_name": engine},
         {"file": "bus-88/evening.mcap", "vehicle": "bus-88", "from": "folder"},
@@ -550,9 +558,10 @@ def test_imported_logs_are_named_without_metadata(imported_fleet, client, settin
         {"file": "loose-log.mcap", "vehicle": "loose-log", "from": "file name"}]
     notes = [n for n in report["notes"] if n["file"] == "loose-log.mcap"]
     assert len(notes) == 1 and "named by its file stem" in notes[0]["note"], report["notes"]
-    # the VIN's two rotated files are one vehicle's chain: the second read the first's edge
+    # each bus's two rotated files are one vehicle's chain: the second read the first's edge
     manifest = json.loads((base / "out" / "manifest.json").read_text())["files"]
-    assert manifest["depot/vin-b.mcap"]["prepared"]["edges"]["before"]["frames"] > 0
+    for second in ("depot/vin-b.mcap", "bus-77/monday-late.mcap"):
+        assert manifest[second]["prepared"]["edges"]["before"]["frames"] > 0, second
     assert {rel: f["vehicle_source"] for rel, f in manifest.items()} == {
         r["file"]: r["from"] for r in report["vehicle_named_by"]}
     on_disk = json.loads((base / "out" / "fleet.json").read_text())
@@ -563,10 +572,12 @@ def test_imported_logs_are_named_without_metadata(imported_fleet, client, settin
     monday = manifest["bus-77/monday.mcap"]["id"]
     again = run_fleet(bare, base / "out", client, settings, groups=False,
                       progress=lambda line: None, vehicle_from=r"(?P<vehicle>bus-\d+)/")
-    assert again["vehicles"] == {VIN: 2, "bus-77": 1, "bus-88": 1, "loose-log": 1}
-    assert again["vehicle_sources"] == {"vin": 2, "regex": 2, "file name": 1}
-    assert again["renamed"] == [{"file": "bus-77/monday.mcap", "from": engine, "to": "bus-77"}]
-    assert again["steps"]["scanned"] == 5 and again["steps"]["decoded"] == 1, again["steps"]
+    assert again["vehicles"] == {VIN: 2, "bus-77": 2, "bus-88": 1, "loose-log": 1}
+    assert again["vehicle_sources"] == {"vin": 2, "regex": 3, "file name": 1}
+    assert again["renamed"] == [
+        {"file": "bus-77/monday-late.mcap", "from": engine, "to": "bus-77"},
+        {"file": "bus-77/monday.mcap", "from": engine, "to": "bus-77"}]
+    assert again["steps"]["scanned"] == 6 and again["steps"]["decoded"] == 2, again["steps"]
     held = {p.parent.parent.name for p in (base / "out" / "dataset").rglob(f"{monday}.parquet")}
     assert held == {"vehicle=bus-77"}, held
 

@@ -187,6 +187,41 @@ def test_the_first_source_that_names_one_wins():
     assert SOURCES == ("metadata", "vin", "regex", "engine name", "folder", "file name")
 
 
+def test_link_names_a_bus_s_files_as_its_frames_do():
+    """A file without a VIN or an engine claim of its own takes what its place-mates'
+    frames agree on, an engine NAME tied to one VIN that VIN; on fresh own naming, so
+    a second call gives the same and ambiguity lends nothing."""
+    from identification.vehicle_id import link
+
+    def f(vehicle, source, place=None, vin=None, name=None):
+        return {"vehicle_own": [vehicle, source], "vehicle_place": place,
+                "vehicle_ids": {"vin": vin, "engine_name": name}}
+
+    files = {
+        "vin": f("V1", "vin", ["folder", "d"], vin="V1", name="name-X"),
+        "name only": f("name-X", "engine name", ["folder", "e"], name="name-X"),
+        "rotated": f("e", "folder", ["folder", "e"]),              # mate of "name only"
+        "regex": f("bus-7", "regex", ["regex", "bus-7"]),
+        "regex mate": f("V2", "vin", ["regex", "bus-7"], vin="V2"),
+        "two buses": f("g", "folder", ["folder", "g"]),
+        "g1": f("name-Y", "engine name", ["folder", "g"], name="name-Y"),
+        "g2": f("name-Z", "engine name", ["folder", "g"], name="name-Z"),
+        "stem": f("s", "file name"),
+        "failed": {"status": "failed"},
+    }
+    want = {"vin": ("V1", "vin", None), "name only": ("V1", "vin", "engine name"),
+            "rotated": ("V1", "vin", "folder"), "regex": ("V2", "vin", "regex"),
+            "regex mate": ("V2", "vin", None), "two buses": ("g", "folder", None),
+            "g1": ("name-Y", "engine name", None), "g2": ("name-Z", "engine name", None),
+            "stem": ("s", "file name", None)}
+    for _ in range(2):
+        link(list(files.values()))
+        got = {k: (v["vehicle"], v["vehicle_source"], v["vehicle_via"])
+               for k, v in files.items() if k != "failed"}
+        assert got == want
+    assert files["failed"] == {"status": "failed"}
+
+
 def test_scan_file_takes_the_first_source_and_says_which(tmp_path):
     from identification.fleet import scan_file
 
