@@ -64,6 +64,10 @@ def synth_command(sub) -> None:
                         "tp_exhaustion, malicious_cts, bam_blocking, request_overload, tsc1, "
                         "'all' or 'none'; settings in [synth.attacks.CLASS]; what was sent in "
                         "truth.json injected.attacks; default [synth.attacks] classes")
+    p.add_argument("--vin", default=None,
+                   help="a VIN the bus sends as VI (PGN 65260, SPN 237; by BAM when over 7 "
+                        "characters), as imported logs without metadata are named by; "
+                        "default [synth] vin (none)")
     p.add_argument("--start-ns", type=int, default=None, metavar="NS",
                    help="epoch of the first frame, ns (default [synth] start_ns)")
     p.set_defaults(func=run)
@@ -109,6 +113,9 @@ def run(args) -> int:
         cfg["start_ns"] = args.start_ns
     from simulation.attacks import parse_attacks
     cfg["attacks"] = parse_attacks(args.attack if args.attack is not None else cfg["attacks"])
+    if args.vin is not None:
+        cfg["vin"] = args.vin
+    check_vin(cfg["vin"])
     if args.passengers is not None:
         if args.passengers < 0:
             raise BusmapError(f"--passengers must be 0 or more, not {args.passengers}")
@@ -140,6 +147,14 @@ def run(args) -> int:
              write_log=False if args.no_log else None, extra_truth=extra,
              effect_runs=bool(cfg["effect_fuel"]) and not args.no_effect_fuel)
     return 0
+
+
+def check_vin(vin: str) -> None:
+    """A VIN VI can carry (SPN 237, J1939-71): printable ASCII, at most 200 characters,
+    without its '*' delimiter."""
+    if len(vin) > 200 or not vin.isascii() or not vin.isprintable() or "*" in vin:
+        raise BusmapError(f"--vin / [synth] vin {vin!r}: printable ASCII without '*' (SPN "
+                          f"237's delimiter), at most 200 characters")
 
 
 def random_bus(args, settings, cfg) -> tuple[Path, dict]:
