@@ -126,10 +126,16 @@ def test_decode_counts_each_class_as_injected(decoded, cls):
             assert item.get("distinct_source_addresses", 1) == len(injected), item
 
 
+def engine_name() -> int:
+    """The synthetic engine's own NAME (its serial from the vehicle id, simulation/synth.py)."""
+    vehicle = synth.synth_config(SETTINGS)["vehicle"]
+    return synth.ecu_name(0, synth.NAME_FUNCTIONS["engine_sa"], synth.vehicle_serial(vehicle))
+
+
 def test_the_hijack_names_both_names_and_the_winner(decoded):
     result, summary = decoded["hijack"]
     [item] = summary["anomalies"]["classes"]["hijack"]["intervals"]
-    engine = synth.ecu_name(0, synth.NAME_FUNCTIONS["engine_sa"])
+    engine = engine_name()
     assert item["source_address"] == "0x00"
     assert item["holder_name"] == f"{engine:016X}"
     assert item["claimant_name"] == result.attacks[0]["impostor_name"]
@@ -153,7 +159,7 @@ def test_align_keeps_the_genuine_sender_when_an_impostor_claims_its_address(hija
     [entry] = aligned.report["identified"]["contested_addresses"]
     injected = result.attacks[0]
     assert entry["message"] == "EEC1" and entry["source_address"] == "0x00"
-    assert entry["genuine_name"] == f"{synth.ecu_name(0, 0):016X}"
+    assert entry["genuine_name"] == f"{engine_name():016X}"
     assert entry["impostor_name"] == injected["impostor_name"]
     assert "claimed 0x00" in entry["why"] and "Kept the first claimant's" in entry["why"]
     # every impostor frame rejected; of the genuine ones at most 0.1 % dropped with them
