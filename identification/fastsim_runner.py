@@ -1,0 +1,60 @@
+"""Run FASTSim-3 on a folder that ``busmap fastsim`` wrote: ``python -I fastsim_runner.py DIR``.
+
+This file imports nothing of busmap, only ``fastsim`` (NREL's FASTSim-3, ``pip install
+fastsim``) and the standard library, so that it runs in an environment that has FASTSim and
+nothing else; ``busmap fastsim`` copies it into DIR as ``run_fastsim.py`` beside the files it
+reads. It loads ``DIR/vehicle.yaml`` (``fastsim.Vehicle.from_file``) and ``DIR/cycle.csv``
+(``fastsim.Cycle.from_file``), drives the cycle with FASTSim's default ``SimParams`` (its
+air density is then a constant 1.2 kg/m³, which vehicle.yaml's drag coefficient allows
+for), and prints one JSON object: the fuel energy FASTSim's fuel converter burned, J, the
+fuel mass by the fuel storage's specific energy, the distance and the duration.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def conventional(sim: dict) -> dict:
+    """The ``Conv`` powertrain of a SimDrive's dictionary (FASTSim-3's serde layout)."""
+    pt = sim["veh"]["pt_type"]
+    if "Conv" not in pt:
+        raise SystemExit(f"not a conventional vehicle: pt_type {sorted(pt)}")
+    return pt["Conv"]
+
+
+def run(folder: Path) -> dict:
+    import fastsim
+
+    veh = fastsim.Vehicle.from_file(folder / "vehicle.yaml")
+    cyc = fastsim.Cycle.from_file(folder / "cycle.csv")
+    sd = fastsim.SimDrive(veh, cyc)
+    sd.run()
+    sim = sd.to_dict()
+    conv = conventional(sim)
+    energy_j = float(conv["fc"]["state"]["energy_fuel_joules"])
+    specific = conv["fs"].get("specific_energy_joules_per_kilogram")
+    state = sim["veh"]["state"]
+    cycle = sim["cyc"]
+    return {"fastsim_version": fastsim.__version__,
+            "fuel_energy_j": energy_j,
+            "fuel_g": 1e3 * energy_j / float(specific) if specific else None,
+            "distance_m": float(state["dist_meters"]),
+            "duration_s": float(cycle["time_seconds"][-1] - cycle["time_seconds"][0]),
+            "trace_met": bool(state["cyc_met_overall"]),
+            "aux_energy_j": float(conv["fc"]["state"]["energy_aux_joules"]),
+            "propulsion_energy_j": float(conv["fc"]["state"]["energy_prop_joules"])}
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) != 1:
+        print("usage: python -I fastsim_runner.py DIR (vehicle.yaml and cycle.csv in DIR)",
+              file=sys.stderr)
+        return 2
+    print(json.dumps(run(Path(argv[0]))))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
