@@ -24,6 +24,7 @@ help:
 	@echo "make test-long - the long checks: the same claims on longer drives and more seeds"
 	@echo "make tools  - only check/install the system tools the tests need"
 	@echo "make bench  - run the benchmarks (results in bench/results/)"
+	@echo "make fastsim RECORDING=REC OUT=DIR - the identified bus as a FASTSim-3 vehicle, run in FASTSim-3"
 	@echo "make sample - regenerate the sample recording (busmap synth)"
 	@echo "make vm-run CMD='...' - run a command in the test VM (kernel with vcan0, vcan1)"
 
@@ -34,6 +35,10 @@ $(STAMP): pyproject.toml constraints.txt
 	  echo "cannot create $(VENV) with $(PYTHON) -m venv: install python3-venv (Debian)"; exit 1; }
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -c constraints.txt -e '.[test]'
+	@# FASTSim-3 (the fastsim extra, busmap fastsim) requires polars ~= 1.4 against busmap's
+	@# pinned polars 2; it imports polars only for its dataframe helpers, which busmap fastsim
+	@# does not call: itself and plotly pinned, without dependencies (the rest are busmap's)
+	$(PY) -m pip install --quiet -c constraints.txt --no-deps fastsim plotly
 	touch $@
 
 # Only what is missing is installed (apt-get, through sudo when not root); rerun when the
@@ -132,6 +137,13 @@ $(DEMO)/simulated.parquet: $(DEMO)/trace.csv $(wildcard $(DEMO)/bus.toml) pipeli
 gap: $(OUT)/report.html
 	$(BUSMAP) gap $(RECORDING) -o $(OUT)
 
+# make fastsim RECORDING=path.mcap [OUT=dir]: the identified bus as a FASTSim-3 vehicle and the
+# recorded drive as its cycle (OUT/fastsim/vehicle.yaml, cycle.csv, fastsim.json); FASTSim-3's
+# fuel beside the measured and busmap simulate's (docs/fastsim.md)
+.PHONY: fastsim
+fastsim: $(OUT)/report.html
+	$(BUSMAP) fastsim $(OUT) -o $(OUT)/fastsim
+
 # --- demo, tests, benchmarks ------------------------------------------------------------
 demo: $(STAMP)
 	@$(MAKE) --no-print-directory maps RECORDING=$(SAMPLE) OUT=$(DEMO) DEM=$(dir $(SAMPLE))
@@ -144,6 +156,9 @@ demo: $(STAMP)
 	@echo "report:                          $(DEMO)/report.html (figures: $(DEMO)/run.json)"
 	@echo "recorded trace (speed, grade, mass): $(DEMO)/trace.csv"
 	@echo "identified bus on that trace:    $(DEMO)/simulated.parquet, $(DEMO)/simulated.summary.json"
+	@echo
+	@$(BUSMAP) fastsim $(DEMO) -o $(DEMO)/fastsim
+	@echo "the bus in FASTSim-3:            $(DEMO)/fastsim/vehicle.yaml, cycle.csv, fastsim.json"
 	@echo
 	@$(BUSMAP) gap $(SAMPLE) -o $(DEMO) --quiet
 	@echo "gap report:                      $(DEMO)/gap_report.html, $(DEMO)/gap_report.json, $(DEMO)/bus_gap.toml"

@@ -15,6 +15,7 @@ from bench import bench_gap  # noqa: E402
 from bench import bench_fleet  # noqa: E402
 from bench import bench_accuracy  # noqa: E402
 from bench import bench_random_buses  # noqa: E402
+from bench import bench_fastsim  # noqa: E402
 from bench.common import save  # noqa: E402
 
 
@@ -35,6 +36,8 @@ def main() -> int:
         "random_buses": bench_random_buses.run(
             settings.get("bench.random_buses_minutes"), settings.get("bench.random_buses_seeds"),
             settings.get("bench.random_buses_gap_cases"), settings.get("bench.random_buses_workers")),
+        "fastsim": bench_fastsim.run(settings.get("bench.fastsim_minutes"),
+                                     settings.get("bench.fastsim_random_bus")),
     }
     for name, result in results.items():
         path = save(name, result)

@@ -88,6 +88,16 @@ def hat_basis(x: np.ndarray, nodes: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(x, nodes, eye[j]) for j in range(nodes.size)], axis=1)
 
 
+def table_fractions(cfg: dict) -> np.ndarray:
+    """The efficiency table's powers as shares of rated power: equal steps, the fit's nodes,
+    and geometric steps from ``first_table_fraction`` up to ``geometric_table_top``, where
+    P / F bends most (the idle fuel over a small output)."""
+    return np.unique(np.concatenate([
+        np.linspace(0.0, 1.0, int(cfg["table_nodes"])), cfg["power_grid_fractions"],
+        np.geomspace(cfg["first_table_fraction"], cfg["geometric_table_top"],
+                     int(cfg["geometric_table_nodes"]))]))
+
+
 def efficiency_curve(power_w: np.ndarray, fuel_w: np.ndarray, fit_w: np.ndarray,
                      table_w: np.ndarray, zero_share: float) -> tuple[np.ndarray, np.ndarray]:
     """FASTSim's efficiency at the ``table_w`` powers from operating points (output power,
@@ -211,8 +221,7 @@ def fit(bus, drive, sim: pl.DataFrame, aligned: pl.DataFrame, cfg: dict, aligned
     lhv = bus.lhv_j_per_g
     rated = rated_power_w(bus.engine)
     fractions = np.asarray(cfg["power_grid_fractions"], float)
-    table = np.unique(np.concatenate([np.linspace(0.0, 1.0, int(cfg["table_nodes"])),
-                                      fractions, [cfg["first_table_fraction"]]]))
+    table = table_fractions(cfg)
     p_rec, f_rec, unloaded = recorded_points(aligned, bus.engine, lhv, aligned_path)
     eff, share = efficiency_curve(p_rec, f_rec, fractions * rated, table * rated,
                                   cfg["zero_power_efficiency_share"])
