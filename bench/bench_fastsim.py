@@ -3,8 +3,9 @@
 ``busmap run`` then ``busmap fastsim``: FASTSim-3's total fuel on the recorded trace beside
 the measured fuel (the claim: within ``[fastsim] max_fuel_error_pct``) and beside
 ``busmap simulate`` on the same bus and trace, with what each of FASTSim's reductions
-costs in fuel (fastsim.json ``reduction_costs``: the 2-D map, one driveline efficiency,
-the road load's k v term, and the rest: DFCO and the idle fuel floor).
+costs in fuel (fastsim.json ``reduction_costs``) and FASTSim − busmap step by step by
+regime (``fastsim_minus_busmap_by_regime_g``: traction, firing without traction, where
+DFCO and busmap's fuel cut disagree).
 
 ``python bench/bench_fastsim.py [minutes] [random-bus seed]`` prints the result as JSON.
 """
@@ -24,26 +25,30 @@ if __package__ in (None, ""):  # run as a script from the repository
 BUSES = ("city12", "artic18")
 
 
+def busmap(*args: str) -> None:
+    res = subprocess.run([sys.executable, "-m", "acquisition.cli", *args], cwd=REPO,
+                         capture_output=True, text=True)
+    if res.returncode:
+        raise RuntimeError(f"busmap {' '.join(args)}: exit {res.returncode}\n{res.stderr[-3000:]}")
+
+
 def one_bus(bus_args: list[str], label: str, minutes: float, tmp: Path) -> dict:
-    busmap = [sys.executable, "-m", "acquisition.cli"]
     rec, out = tmp / f"{label}-rec", tmp / f"{label}-run"
-    subprocess.run([*busmap, "synth", "-o", str(rec), "--minutes", str(minutes), "--seed", "11",
-                    "--known", "all", "--no-log", *bus_args],
-                   check=True, cwd=REPO, capture_output=True)
-    subprocess.run([*busmap, "run", str(rec / "recording.mcap"), "-o", str(out)],
-                   check=True, cwd=REPO, capture_output=True)
+    busmap("synth", "-o", str(rec), "--minutes", str(minutes), "--seed", "11", "--known", "all",
+           "--no-log", *bus_args)
+    busmap("run", str(rec / "recording.mcap"), "-o", str(out))
     start = time.perf_counter()
-    subprocess.run([*busmap, "fastsim", str(out), "--quiet"], check=True, cwd=REPO,
-                   capture_output=True)
+    busmap("fastsim", str(out), "--quiet")
     elapsed = time.perf_counter() - start
     doc = json.loads((out / "fastsim" / "fastsim.json").read_text())
     v = doc["vehicle"]
     return {"bus": label, "fastsim_s": round(elapsed, 2), "fuel_g": doc["fuel_g"],
             "difference_pct": doc["difference_pct"], "reduction_costs": doc["reduction_costs"],
+            "fastsim_minus_busmap_by_regime_g": doc.get("fastsim_minus_busmap_by_regime_g"),
             "fastsim": {k: doc["fastsim"].get(k) for k in ("ran", "fastsim_version", "trace_met")},
             "exported": {k: v[k] for k in ("rated_power_w", "transmission_efficiency",
                                            "aux_power_w", "rolling_coef", "drag_coef",
-                                           "dfco_speed_m_per_s", "idle_fuel_w", "mass_kg")}}
+                                           "dfco", "idle_fuel_w", "mass_kg")}}
 
 
 def run(minutes: float = 40.0, random_seed: int = 101) -> dict:
@@ -61,11 +66,13 @@ def run(minutes: float = 40.0, random_seed: int = 101) -> dict:
     return {"minutes": minutes, "claim_pct": limit, "buses": rows,
             "all_within_claim": all(r["within_claim"] for r in rows),
             "why_fastsim_differs_from_busmap": (
-                "reduction_costs: fuel_map_2d_on_busmap_run_g (the 1-D efficiency on busmap's "
-                "operating points), driveline_one_efficiency_g (converter, shift schedule and "
-                "gear efficiencies as one constant), road_load_linear_term_g, "
-                "fuel_cut_idle_and_rest_g (DFCO instead of busmap's fuel cut, the idle fuel "
-                "floor, no auxiliaries under DFCO)")}
+                "fastsim_minus_busmap_by_regime_g, the parts sum to the difference: "
+                "traction_fuel_map_2d_g (the 1-D efficiency against the 2-D map at busmap's "
+                "operating points), traction_crank_power_g (one driveline efficiency for "
+                "converter, gears and axle, a constant auxiliary power, no engine inertia), "
+                "fired_without_traction_g (the curve at the auxiliary power against the map "
+                "at idle speed), dfco_where_busmap_fires_g and fuel_where_busmap_cuts_g "
+                "(FASTSim's DFCO rule against busmap's fuel cut by lockup and gear)")}
 
 
 if __name__ == "__main__":

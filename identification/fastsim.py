@@ -51,6 +51,8 @@ from acquisition.errors import BusmapError, InputError
 
 RAD_S_PER_RPM = 2.0 * math.pi / 60.0
 G_M_PER_S2 = 9.80665
+#: FASTSim-3's DFCO default ``stopped_speed_threshold`` (conv.rs), m/s.
+STOPPED_M_PER_S = 0.05
 #: FASTSim-3's air density under its default SimParams (``f2_const_air_density``), kg/m³.
 FASTSIM_AIR_DENSITY_KG_PER_M3 = 1.2
 RUNNER = Path(__file__).with_name("fastsim_runner.py")
@@ -143,12 +145,27 @@ def split_linear_term(speed_m_per_s: np.ndarray, force_per_speed_n_s_per_m: floa
     return float(a), float(b)
 
 
-def dfco_speed_m_per_s(bus) -> float:
-    """Road speed at which the lockup opens in its lowest gear: below it the converter lets
-    the engine fall to idle, where busmap's engine is fuelled (no fuel cut)."""
-    gear = max(1, int(bus.shift.lockup_min_gear))
-    ratio = bus.gearbox.ratios[gear - 1] * bus.gearbox.axle_ratio
-    return float(bus.shift.lockup_off_rpm * RAD_S_PER_RPM / ratio * bus.wheel_radius_m)
+def dfco_speed(sim: pl.DataFrame, cycle, v: dict, dt_s: float) -> dict:
+    """FASTSim's DFCO minimum speed from busmap's run of the drive: FASTSim cuts the fuel
+    where the trace decelerates with no tractive power asked (its road load, at the cycle's
+    own speed steps; ``conv.rs`` DfcoControls); the speed above which those samples last as
+    long as busmap's engine is in fuel cut while moving (its lockup, gears and fuel-cut
+    margin decide that, which FASTSim has not). Without a fuel cut DFCO is off."""
+    moving = sim["speed_m_per_s"].to_numpy() > STOPPED_M_PER_S
+    cut_s = float(np.sum((sim["fuel_rate_g_per_h"].to_numpy() == 0) & moving) * dt_s)
+    u = cycle.speed_m_per_s
+    accel = np.diff(u, prepend=u[0]) / dt_s
+    theta = np.arctan(np.nan_to_num(cycle.grade))
+    m = v["mass_kg"]
+    m_eff = m + v["num_wheels"] * v["wheel_inertia_kg_m2"] / v["wheel_radius_m"] ** 2
+    force = (m_eff * accel + m * G_M_PER_S2 * (v["rolling_coef"] * np.cos(theta) + np.sin(theta))
+             + 0.5 * FASTSIM_AIR_DENSITY_KG_PER_M3 * v["drag_coef"] * v["frontal_area_m2"] * u ** 2)
+    candidates = np.sort(u[(accel <= 0) & (force <= 0) & (u > STOPPED_M_PER_S)])[::-1]
+    doc = {"busmap_fuel_cut_s": cut_s, "coasting_s": float(candidates.size * dt_s)}
+    if cut_s <= 0 or not candidates.size:
+        return {**doc, "enabled": False, "speed_m_per_s": 0.0}
+    k = min(int(round(cut_s / dt_s)), candidates.size)
+    return {**doc, "enabled": True, "speed_m_per_s": float(candidates[max(k - 1, 0)])}
 
 
 def transmission_efficiency(sim: pl.DataFrame) -> float:
@@ -247,7 +264,7 @@ def fit(bus, drive, sim: pl.DataFrame, aligned: pl.DataFrame, cfg: dict, aligned
         "linear_term_split_n": [a_n, b_n],
         "wheel_inertia_kg_m2": road.rotating_mass_factor * m * bus.wheel_radius_m ** 2
         / cfg["num_wheels"],
-        "wheel_radius_m": bus.wheel_radius_m, "dfco_speed_m_per_s": dfco_speed_m_per_s(bus),
+        "wheel_radius_m": bus.wheel_radius_m, "num_wheels": cfg["num_wheels"],
         "lhv_j_per_g": lhv, "fuel_density_kg_per_m3": bus.fuel_density_kg_per_m3,
         "ambient_temp_k": bus.ambient.temperature_k,
     }
@@ -262,12 +279,14 @@ def vehicle_document(name: str, v: dict, cfg: dict, dt_s: float) -> dict:
           "eff_interp_from_pwr_out": {"data": {"grid": [v["power_grid_fractions"]],
                                                "values": v["efficiency"]},
                                       "strategy": "Linear", "extrapolate": "Error"},
-          "pwr_idle_fuel_watts": v["idle_fuel_w"]}
+          "pwr_idle_fuel_watts": v["idle_fuel_w"],
+          "save_interval": 1}  # its per-step history: run_fastsim.py writes fastsim_steps.csv
     tank_j = cfg["fuel_tank_l"] * v["fuel_density_kg_per_m3"] * v["lhv_j_per_g"]
     fs = {"pwr_out_max_watts": 10.0 * rated, "pwr_ramp_lag_seconds": dt_s,
           "energy_capacity_joules": tank_j,
           "specific_energy_joules_per_kilogram": 1e3 * v["lhv_j_per_g"]}
-    dfco = {"dfco_enabled": True, "minimum_dfco_speed_meters_per_second": v["dfco_speed_m_per_s"],
+    dfco = {"dfco_enabled": v["dfco"]["enabled"],
+            "minimum_dfco_speed_meters_per_second": v["dfco"]["speed_m_per_s"],
             "minimum_dfco_deceleration_meters_per_second_squared": 0.0}
     chassis = {"drag_coef": v["drag_coef"], "frontal_area_square_meters": v["frontal_area_m2"],
                "wheel_rr_coef": v["rolling_coef"],
@@ -281,7 +300,7 @@ def vehicle_document(name: str, v: dict, cfg: dict, dt_s: float) -> dict:
                                  "transmission": {"eff_interp": v["transmission_efficiency"]},
                                  "dfco_cntrl": dfco, "alt_eff": 1.0}},
             "chassis": chassis, "mass_kilograms": v["mass_kg"],
-            "pwr_aux_base_watts": v["aux_power_w"]}
+            "pwr_aux_base_watts": v["aux_power_w"], "save_interval": 1}
 
 
 # ---- the files ------------------------------------------------------------------------------
@@ -300,8 +319,10 @@ def vehicle_comments(v: dict, source: str) -> list[str]:
              f"chassis: mass {v['mass_kg']:.0f} kg; c_rr and drag_coef carry busmap's f, k, w, "
              f"Cd at FASTSim's constant air density {FASTSIM_AIR_DENSITY_KG_PER_M3} kg/m3;",
              "  wheel inertia carries busmap's rotating-mass factor e.",
-             f"dfco: fuel cut while decelerating above {v['dfco_speed_m_per_s']:.2f} m/s "
-             "(the lockup's opening speed in its lowest gear).", "",
+             f"dfco: fuel cut while decelerating without tractive power above "
+             f"{v['dfco']['speed_m_per_s']:.2f} m/s: as long as busmap's", "  model of the bus "
+             f"cuts its fuel on this drive ({v['dfco']['busmap_fuel_cut_s']:.0f} s while moving).",
+             "",
              "What FASTSim-3 cannot represent (its cost in fuel on this drive: fastsim.json):"]
     lines += [f"  - {key}: {text}" for key, text in DROPPED.items()]
     return lines
@@ -348,39 +369,67 @@ def run_fastsim(python: str, dest: Path, timeout_s: float) -> dict:
 # ---- what the reductions cost ---------------------------------------------------------------
 def reduction_costs(v: dict, sim: pl.DataFrame, p_rec: np.ndarray, f_rec: np.ndarray,
                     rec_dt_s: float, dt_s: float, k_s_per_m: float) -> dict:
-    """Fuel, g, each reduction changes on this drive (+: FASTSim's form burns more):
+    """What FASTSim's forms cost before FASTSim runs, g unless named (+: more fuel):
 
-    * ``fuel_map_2d_g`` — the curve against the map on the recorded operating points;
-    * ``fuel_map_2d_on_busmap_run_g`` — the same on busmap's run of the drive;
-    * ``driveline_one_efficiency_g`` — busmap's run: crank power as FASTSim forms it
-      (wheel power / η + the auxiliaries) against busmap's own, both through the curve
-      (converter, shift schedule, per-gear efficiencies, engine inertia);
+    * ``fuel_map_2d_recorded_points_g`` — the curve against the map on the recorded points it
+      was fitted on (about 0: the fit keeps their total), and the points' RMS scatter
+      about it (``fuel_map_2d_point_rms_pct``, % of their mean fuel): the engine speed
+      FASTSim does not know;
+    * ``fuel_map_2d_busmap_run_g`` — the same curve on busmap's run of the drive;
     * ``road_load_linear_term_g`` — the work the k v split leaves over, at the drive's mean
       efficiency through the transmission."""
     args = (v["rated_power_w"], v["power_grid_fractions"], v["efficiency"], v["idle_fuel_w"])
-    per_g = dt_s / v["lhv_j_per_g"]
-    p_sim, f_sim, aux_w, fuelled = _simulated_points(sim, v["lhv_j_per_g"])
-    curve_sim = converter_fuel_w(p_sim[fuelled], *args)
+    p_sim, f_sim, _, fuelled = _simulated_points(sim, v["lhv_j_per_g"])
     speed = sim["speed_m_per_s"].to_numpy()
-    wheel = sim["wheel_force_n"].to_numpy() * speed
-    fastsim_p = np.maximum(wheel, 0.0) / v["transmission_efficiency"] + aux_w
     a_n, b_n = v["linear_term_split_n"]
     c = v["mass_kg"] * G_M_PER_S2 * k_s_per_m
     left_j = np.sum(np.where(speed > 0.5, (a_n + b_n * speed ** 2 - c * speed) * speed, 0.0)) * dt_s
-    mean_eff = float(np.sum(p_rec) / np.sum(f_rec))
     curve_rec = converter_fuel_w(p_rec, *args)
     return {
         "fuel_map_2d_point_rms_pct": float(100 * np.sqrt(np.mean((curve_rec - f_rec) ** 2))
                                            / np.mean(f_rec)),
-        "fuel_map_2d_g": float((np.sum(curve_rec) - np.sum(f_rec))
-                               * rec_dt_s / v["lhv_j_per_g"]),
-        "fuel_map_2d_on_busmap_run_g": float((np.sum(curve_sim) - np.sum(f_sim[fuelled]))
-                                             * per_g),
-        "driveline_one_efficiency_g": float((np.sum(converter_fuel_w(fastsim_p[fuelled], *args))
-                                             - np.sum(curve_sim)) * per_g),
-        "road_load_linear_term_g": float(left_j / (v["transmission_efficiency"] * mean_eff)
+        "fuel_map_2d_recorded_points_g": float((np.sum(curve_rec) - np.sum(f_rec)) * rec_dt_s
+                                               / v["lhv_j_per_g"]),
+        "fuel_map_2d_busmap_run_g": float((np.sum(converter_fuel_w(p_sim[fuelled], *args))
+                                           - np.sum(f_sim[fuelled])) * dt_s / v["lhv_j_per_g"]),
+        "road_load_linear_term_g": float(left_j / (v["transmission_efficiency"]
+                                                   * np.sum(p_rec) / np.sum(f_rec))
                                          / v["lhv_j_per_g"]),
     }
+
+
+def difference_by_regime(v: dict, sim: pl.DataFrame, steps: pl.DataFrame, dt_s: float) -> dict:
+    """FASTSim − busmap fuel, g, step by step on the same trace, split by what each model
+    does there; the parts sum to the whole difference. FASTSim's row i is the step that
+    ends at i, busmap's the one that starts there.
+
+    * ``traction_fuel_map_2d_g`` — both fire with tractive power: the curve against the map
+      at busmap's operating points;
+    * ``traction_crank_power_g`` — ... FASTSim's own crank power there against busmap's
+      (one driveline efficiency, a constant auxiliary power, no engine inertia, the road
+      load's forms);
+    * ``fired_without_traction_g`` — both fire, no tractive power (idle, stops, coasting
+      below the DFCO speed): the curve at the auxiliary power and the idle floor against
+      the map at idle speed;
+    * ``dfco_where_busmap_fires_g`` / ``fuel_where_busmap_cuts_g`` — where FASTSim's DFCO
+      rule and busmap's fuel cut disagree."""
+    lhv = v["lhv_j_per_g"]
+    args = (v["rated_power_w"], v["power_grid_fractions"], v["efficiency"], v["idle_fuel_w"])
+    shift = lambda col: np.append(steps[col].to_numpy()[1:], 0)  # noqa: E731
+    n = min(steps.height, sim.height)
+    f_fs, on = shift("pwr_fuel_watts")[:n], shift("fc_on").astype(bool)[:n]
+    p_map, f_bm, _, fires = (x[:n] for x in _simulated_points(sim, lhv))
+    traction = fires & on & (sim["wheel_force_n"].to_numpy()[:n] > 0)
+    g = lambda x, m: float(np.sum(x[m]) * dt_s / lhv)  # noqa: E731
+    curve = converter_fuel_w(p_map, *args)
+    return {"traction_fuel_map_2d_g": g(curve, traction) - g(f_bm, traction),
+            "traction_crank_power_g": g(f_fs, traction) - g(curve, traction),
+            "fired_without_traction_g": g(f_fs, fires & on & ~traction)
+            - g(f_bm, fires & on & ~traction),
+            "dfco_where_busmap_fires_g": -g(f_bm, fires & ~on),
+            "fuel_where_busmap_cuts_g": g(f_fs, ~fires & on),
+            "busmap_beyond_fastsim_steps_g": g(np.asarray(sim["fuel_rate_g_per_h"].to_numpy()[n:]
+                                                          * lhv / 3600.0), slice(None))}
 
 
 # ---- the command ----------------------------------------------------------------------------
@@ -398,11 +447,13 @@ def export(out: Path, dest: Path, settings, *, python: str | None = None) -> dic
     aligned_path = out / "aligned.parquet"
     aligned = pl.read_parquet(aligned_path)
     v = fit(bus, drive, sim, aligned, cfg, aligned_path)
+    cycle = drive.cycle.resample(cfg["dt_s"])
+    v["dfco"] = dfco_speed(sim, cycle, v, cfg["dt_s"])
     dest.mkdir(parents=True, exist_ok=True)
     write_vehicle_yaml(vehicle_document(bus.name, v, cfg, cfg["dt_s"]),
                        vehicle_comments(v, f"{out.name}/bus.toml and its maps"),
                        dest / "vehicle.yaml")
-    write_cycle_csv(drive.cycle.resample(cfg["dt_s"]), dest / "cycle.csv")
+    write_cycle_csv(cycle, dest / "cycle.csv")
     shutil.copyfile(RUNNER, dest / "run_fastsim.py")
     t = aligned["time_s"].cast(pl.Float64).to_numpy()
     p_rec, f_rec, _ = recorded_points(aligned, bus.engine, bus.lhv_j_per_g, aligned_path)
@@ -410,7 +461,7 @@ def export(out: Path, dest: Path, settings, *, python: str | None = None) -> dic
     busmap_g = float(np.sum(sim["fuel_rate_g_per_h"].to_numpy()) * cfg["dt_s"] / 3600.0)
     doc = {"run": str(out), "files": ["vehicle.yaml", "cycle.csv", "run_fastsim.py"],
            "vehicle": v, "dropped": DROPPED,
-           "cycle": {"samples": len(drive.cycle.resample(cfg["dt_s"])), "dt_s": cfg["dt_s"],
+           "cycle": {"samples": len(cycle), "dt_s": cfg["dt_s"],
                      "grade_source": drive.grade_source,
                      "gears": "recorded (ETC2/ETC1)" if cfg["recorded_gears"]
                      else "bus.toml's shift schedule"},
@@ -428,12 +479,8 @@ def export(out: Path, dest: Path, settings, *, python: str | None = None) -> dic
         doc["fuel_g"]["fastsim"] = result["fuel_g"]
     f = doc["fuel_g"]
     if f["fastsim"] is not None:
-        costs = doc["reduction_costs"]
-        # what the listed reductions do not explain: DFCO against busmap's fuel cut, the idle
-        # fuel floor, no auxiliaries under DFCO, no engine inertia
-        doc["reduction_costs"]["fuel_cut_idle_and_rest_g"] = f["fastsim"] - f["busmap_simulate"] - sum(
-            costs[k] for k in ("fuel_map_2d_on_busmap_run_g", "driveline_one_efficiency_g",
-                               "road_load_linear_term_g"))
+        steps = pl.read_csv(dest / "fastsim_steps.csv")
+        doc["fastsim_minus_busmap_by_regime_g"] = difference_by_regime(v, sim, steps, cfg["dt_s"])
     doc["difference_pct"] = {
         "fastsim_vs_measured": _pct(f["fastsim"], f["measured"]),
         "fastsim_vs_busmap_simulate": _pct(f["fastsim"], f["busmap_simulate"]),
@@ -456,6 +503,10 @@ def summary(doc: dict) -> str:
                      f"({d['fastsim_vs_measured']:+.2f} % of measured, "
                      f"{d['fastsim_vs_busmap_simulate']:+.2f} % of busmap)")
     costs = doc["reduction_costs"]
-    lines.append("  what FASTSim's form costs on this drive: " + ", ".join(
-        f"{k[:-2].replace('_', ' ')} {val:+.1f} g" for k, val in costs.items() if k.endswith("_g")))
+    lines.append(f"  the 1-D efficiency on the drive's points: {costs['fuel_map_2d_point_rms_pct']:.1f} "
+                 f"% RMS scatter, {costs['fuel_map_2d_busmap_run_g']:+.1f} g on busmap's run")
+    parts = doc.get("fastsim_minus_busmap_by_regime_g") or {}
+    if parts:
+        lines.append("  FASTSim - busmap by regime: " + ", ".join(
+            f"{k[:-2].replace('_', ' ')} {val:+.1f} g" for k, val in parts.items() if val))
     return "\n".join(lines)

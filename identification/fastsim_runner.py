@@ -7,10 +7,13 @@ reads. It loads ``DIR/vehicle.yaml`` (``fastsim.Vehicle.from_file``) and ``DIR/c
 (``fastsim.Cycle.from_file``), drives the cycle with FASTSim's default ``SimParams`` (its
 air density is then a constant 1.2 kg/m³, which vehicle.yaml's drag coefficient allows
 for), and prints one JSON object: the fuel energy FASTSim's fuel converter burned, J, the
-fuel mass by the fuel storage's specific energy, the distance and the duration.
+fuel mass by the fuel storage's specific energy, the distance and the duration; and writes
+``DIR/fastsim_steps.csv``, FASTSim's power flows at each step (vehicle.yaml's
+``save_interval: 1`` keeps them).
 """
 from __future__ import annotations
 
+import csv
 import json
 import sys
 from pathlib import Path
@@ -22,6 +25,30 @@ def conventional(sim: dict) -> dict:
     if "Conv" not in pt:
         raise SystemExit(f"not a conventional vehicle: pt_type {sorted(pt)}")
     return pt["Conv"]
+
+
+#: fastsim_steps.csv's columns: (column, the SimDrive history it comes from).
+STEPS = (("time_seconds", ("veh", "history", "time_seconds")),
+         ("speed_ach_meters_per_second", ("veh", "history", "speed_ach_meters_per_second")),
+         ("pwr_tractive_watts", ("veh", "history", "pwr_tractive_watts")),
+         ("fc_on", ("fc", "history", "fc_on")),
+         ("pwr_prop_watts", ("fc", "history", "pwr_prop_watts")),
+         ("pwr_aux_watts", ("fc", "history", "pwr_aux_watts")),
+         ("pwr_fuel_watts", ("fc", "history", "pwr_fuel_watts")))
+
+
+def write_steps(sim: dict, conv: dict, path: Path) -> int:
+    """FASTSim's per-step history as CSV; the number of rows (0 without a history)."""
+    roots = {"veh": sim["veh"], "fc": conv["fc"]}
+    try:
+        columns = [roots[a][b][c] for _, (a, b, c) in STEPS]
+    except KeyError:
+        return 0
+    with open(path, "w", newline="") as fh:
+        out = csv.writer(fh)
+        out.writerow([name for name, _ in STEPS])
+        out.writerows(zip(*columns))
+    return len(columns[0])
 
 
 def run(folder: Path) -> dict:
@@ -44,7 +71,8 @@ def run(folder: Path) -> dict:
             "duration_s": float(cycle["time_seconds"][-1] - cycle["time_seconds"][0]),
             "trace_met": bool(state["cyc_met_overall"]),
             "aux_energy_j": float(conv["fc"]["state"]["energy_aux_joules"]),
-            "propulsion_energy_j": float(conv["fc"]["state"]["energy_prop_joules"])}
+            "propulsion_energy_j": float(conv["fc"]["state"]["energy_prop_joules"]),
+            "steps": write_steps(sim, conv, folder / "fastsim_steps.csv")}
 
 
 def main(argv: list[str]) -> int:

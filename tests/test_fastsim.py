@@ -41,12 +41,25 @@ def test_fastsim_runs_the_exported_bus_within_the_claim(exported):
     # the same drive: FASTSim's distance is the trace's, within 0.5 %
     assert doc["fastsim"]["distance_m"] == pytest.approx(
         json.loads((dest / "fastsim.json").read_text())["fastsim"]["distance_m"])
-    costs = doc["reduction_costs"]
     # the curve is fitted in fuel on the recorded points: it burns their total within 0.5 %
-    assert abs(costs["fuel_map_2d_g"]) < 0.005 * f["measured"]
-    parts = sum(costs[k] for k in ("fuel_map_2d_on_busmap_run_g", "driveline_one_efficiency_g",
-                                   "road_load_linear_term_g", "fuel_cut_idle_and_rest_g"))
-    assert f["busmap_simulate"] + parts == pytest.approx(f["fastsim"], rel=1e-9)
+    assert abs(doc["reduction_costs"]["fuel_map_2d_recorded_points_g"]) < 0.005 * f["measured"]
+    # FASTSim's steps against busmap's, by regime: the parts are the whole difference
+    parts = doc["fastsim_minus_busmap_by_regime_g"]
+    assert f["busmap_simulate"] + sum(parts.values()) == pytest.approx(f["fastsim"], rel=1e-9)
+
+
+def test_dfco_lasts_as_long_as_busmaps_fuel_cut(exported):
+    """FASTSim's DFCO (fc off while moving, from its own step history) lasts as long as
+    busmap's engine is in fuel cut on the same trace, within 2 %: the minimum speed mimics
+    FASTSim's rule correctly."""
+    import polars as pl
+
+    dest, doc = exported
+    steps = pl.read_csv(dest / "fastsim_steps.csv")
+    off = steps.filter(~pl.col("fc_on") & (pl.col("speed_ach_meters_per_second") > 0.05))
+    dfco = doc["vehicle"]["dfco"]
+    assert dfco["enabled"] and dfco["busmap_fuel_cut_s"] > 60.0
+    assert off.height * CFG["dt_s"] == pytest.approx(dfco["busmap_fuel_cut_s"], rel=0.02)
 
 
 def test_exported_values_follow_from_the_bus(exported, run_cache):
@@ -63,7 +76,6 @@ def test_exported_values_follow_from_the_bus(exported, run_cache):
     assert 0.6 < v["transmission_efficiency"] < best
     eff = np.asarray(v["efficiency"])
     assert eff.max() <= 0.5 and eff[0] < 0.01  # a diesel's best is ~0.45
-    assert v["dfco_speed_m_per_s"] == pytest.approx(fs.dfco_speed_m_per_s(bus))
 
 
 def test_files_load_where_only_fastsim_is_importable(exported):
@@ -135,7 +147,8 @@ def test_fastsim_burns_what_its_formula_says(tmp_path):
          "efficiency": [0.0003, 0.03, 0.30, 0.40, 0.38], "idle_fuel_w": 10e3,
          "transmission_efficiency": 0.9, "aux_power_w": 3000.0, "mass_kg": 15000.0,
          "rolling_coef": 0.008, "drag_coef": 0.7, "frontal_area_m2": 7.0,
-         "wheel_inertia_kg_m2": 20.0, "wheel_radius_m": 0.47, "dfco_speed_m_per_s": 3.0,
+         "wheel_inertia_kg_m2": 20.0, "wheel_radius_m": 0.47, "num_wheels": 6,
+         "dfco": {"enabled": True, "speed_m_per_s": 3.0},
          "lhv_j_per_g": 42800.0, "fuel_density_kg_per_m3": 835.0}
     fs.write_vehicle_yaml(fs.vehicle_document("check", v, CFG, 1.0), ["a test"],
                           tmp_path / "vehicle.yaml")
