@@ -18,10 +18,12 @@ with a shift schedule and per-gear efficiencies, a speed-linear road-load term. 
 reduced here to FASTSim's form, and the reduction is fitted on the drive itself:
 
 * **fuel converter** — the identified map read at the operating points the bus actually
-  drove (``aligned.parquet``: EEC1 SPN 190 × the map-axis torque, firing samples), its
-  efficiency P / F at each node of the power grid as the fuel-weighted mean of the points
-  around it (hat weights: ΣφP / ΣφF), held beyond the drive's highest power;
-  ``pwr_idle_fuel`` is the map's fuel at idle and zero torque;
+  drove (``aligned.parquet``: EEC1 SPN 190 × the map-axis torque, firing samples with
+  output power); fuel power fitted piecewise linear in output power by least squares (a
+  point's error counts in fuel: the powers where the drive burns its fuel weigh most, and
+  the fit keeps their total), written as efficiency on a finer table, the last efficiency
+  held beyond the drive's highest power; ``pwr_idle_fuel`` is the map's fuel at idle and
+  zero torque;
 * **transmission** — busmap's bus model drives the recorded trace backwards
   (:func:`identification.gap.simulate_drive`, bus.toml's shift schedule unless
   ``[fastsim] recorded_gears``): positive wheel work over positive pump work, converter,
@@ -29,10 +31,11 @@ reduced here to FASTSim's form, and the reduction is fitted on the drive itself:
 * **auxiliaries** — the same run's mean auxiliary power over its fuelled steps;
 * **road load** — k v is split into a constant and a v² part by least squares weighted by
   the drive's speed (energy weight); the v² part and w join the drag at FASTSim's density;
-* **DFCO** — from the speed at which the lockup opens in its lowest gear (below it the
-  converter lets the engine fall to idle, where busmap's engine is fuelled).
+* **DFCO** — the minimum speed at which FASTSim's rule cuts the fuel on the trace as long
+  as busmap's engine is in fuel cut on the same drive (:func:`dfco_speed`).
 
-:func:`reduction_costs` says what each reduction costs in fuel on this drive.
+:func:`reduction_costs` says what the reductions cost before FASTSim runs;
+:func:`difference_by_regime` splits FASTSim − busmap step by step once it has.
 """
 from __future__ import annotations
 
@@ -227,9 +230,44 @@ def load_run(out: Path, settings, cfg: dict):
         raise InputError("not a run folder (busmap run REC -o OUT)", path=out)
     bus = load_bus(_require(out / "bus.toml", "the identified bus (busmap maps / busmap run)"))
     _require(out / "aligned.parquet", "the aligned signals (busmap align / busmap run)")
-    drive_cfg = {**gap_settings(settings), "recorded_gears": cfg["recorded_gears"]}
-    drive = build_drive(out, drive_cfg, settings)
+    gap = gap_settings(settings)
+    raw = build_drive(out, {**gap, "recorded_gears": cfg["recorded_gears"],
+                            "speed_smoothing_s": 0.0}, settings)
+    drive = plausible_drive(raw, cfg, gap["speed_smoothing_s"])
     return bus, drive, simulate_drive(bus, drive, cfg["dt_s"])
+
+
+def _bridged(t: np.ndarray, x: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    return np.interp(t, t[keep], x[keep]) if keep.any() else np.zeros(t.size)
+
+
+def plausible_drive(drive, cfg: dict, smoothing_s: float):
+    """The recorded drive with the samples no bus can drive bridged linearly and counted in
+    its notes: a speed further from its neighbours' median than ``[fastsim]
+    max_abs_acceleration_m_per_s2`` allows (:func:`simulation.commands.plausible_speed`), a
+    grade steeper than ``max_abs_grade`` (FASTSim cannot drive them; busmap's run beside it
+    drives the same trace); then the speed averaged over ``smoothing_s`` as the gap does."""
+    from dataclasses import replace
+
+    from simulation.commands import plausible_speed, smooth_speed
+    from simulation.cycles import STOP_SPEED_M_PER_S
+
+    c = drive.cycle
+    keep_v = plausible_speed(c.time_s, c.speed_m_per_s, cfg["max_abs_acceleration_m_per_s2"])
+    keep_g = np.isfinite(c.grade) & (np.abs(c.grade) <= cfg["max_abs_grade"])
+    speed = _bridged(c.time_s, c.speed_m_per_s, keep_v)
+    cycle = replace(c, speed_m_per_s=speed, grade=_bridged(c.time_s, c.grade, keep_g),
+                    stop=speed < STOP_SPEED_M_PER_S)
+    if smoothing_s:
+        cycle = smooth_speed(cycle, smoothing_s)
+    cycle.channels["vehicle_speed_m_per_s"] = cycle.speed_m_per_s
+    notes = list(drive.notes)
+    notes += [f"{int((~keep).sum())} {what} samples bridged: {why}" for keep, what, why in (
+        (keep_v, "speed", f"more than {cfg['max_abs_acceleration_m_per_s2']:g} m/s² from their "
+                          "neighbours' median"),
+        (keep_g, "grade", f"steeper than {cfg['max_abs_grade']:g} or not a number"))
+        if (~keep).any()]
+    return replace(drive, cycle=cycle, notes=notes)
 
 
 def fit(bus, drive, sim: pl.DataFrame, aligned: pl.DataFrame, cfg: dict, aligned_path: Path

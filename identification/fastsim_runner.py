@@ -6,7 +6,9 @@ nothing else; ``busmap fastsim`` copies it into DIR as ``run_fastsim.py`` beside
 reads. It loads ``DIR/vehicle.yaml`` (``fastsim.Vehicle.from_file``) and ``DIR/cycle.csv``
 (``fastsim.Cycle.from_file``), drives the cycle with FASTSim's default ``SimParams`` (its
 air density is then a constant 1.2 kg/m³, which vehicle.yaml's drag coefficient allows
-for), and prints one JSON object: the fuel energy FASTSim's fuel converter burned, J, the
+for) but one: a step the vehicle cannot follow at full power is allowed within FASTSim's
+own trace-miss tolerances (``trace_miss_opts = "AllowChecked"``; the default ``Error``
+stops there) and counted, and prints one JSON object: the fuel energy FASTSim's fuel converter burned, J, the
 fuel mass by the fuel storage's specific energy, the distance and the duration; and writes
 ``DIR/fastsim_steps.csv``, FASTSim's power flows at each step (vehicle.yaml's
 ``save_interval: 1`` keeps them).
@@ -31,6 +33,7 @@ def conventional(sim: dict) -> dict:
 STEPS = (("time_seconds", ("veh", "history", "time_seconds")),
          ("speed_ach_meters_per_second", ("veh", "history", "speed_ach_meters_per_second")),
          ("pwr_tractive_watts", ("veh", "history", "pwr_tractive_watts")),
+         ("cyc_met", ("veh", "history", "cyc_met")),
          ("fc_on", ("fc", "history", "fc_on")),
          ("pwr_prop_watts", ("fc", "history", "pwr_prop_watts")),
          ("pwr_aux_watts", ("fc", "history", "pwr_aux_watts")),
@@ -51,12 +54,23 @@ def write_steps(sim: dict, conv: dict, path: Path) -> int:
     return len(columns[0])
 
 
+def missed_steps(sim: dict) -> int | None:
+    """Steps whose achieved speed fell short of the cycle's by more than 1 mm/s."""
+    history = sim["veh"].get("history")
+    if not history:
+        return None
+    return sum(ach < cyc - 1e-3 for ach, cyc in zip(history["speed_ach_meters_per_second"],
+                                                    sim["cyc"]["speed_meters_per_second"]))
+
+
 def run(folder: Path) -> dict:
     import fastsim
 
     veh = fastsim.Vehicle.from_file(folder / "vehicle.yaml")
     cyc = fastsim.Cycle.from_file(folder / "cycle.csv")
-    sd = fastsim.SimDrive(veh, cyc)
+    params = fastsim.SimParams.default().to_dict()
+    params["trace_miss_opts"] = "AllowChecked"
+    sd = fastsim.SimDrive(veh, cyc, fastsim.SimParams.from_dict(params))
     sd.run()
     sim = sd.to_dict()
     conv = conventional(sim)
@@ -70,6 +84,9 @@ def run(folder: Path) -> dict:
             "distance_m": float(state["dist_meters"]),
             "duration_s": float(cycle["time_seconds"][-1] - cycle["time_seconds"][0]),
             "trace_met": bool(state["cyc_met_overall"]),
+            "trace_missed_steps": missed_steps(sim),
+            "cycle_distance_m": float(cycle["dist_meters"][-1]) if cycle.get("dist_meters")
+            else None,
             "aux_energy_j": float(conv["fc"]["state"]["energy_aux_joules"]),
             "propulsion_energy_j": float(conv["fc"]["state"]["energy_prop_joules"]),
             "steps": write_steps(sim, conv, folder / "fastsim_steps.csv")}

@@ -190,3 +190,30 @@ def test_the_command_says_which_file_is_missing(tmp_path, capsys):
     assert main(["fastsim", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "bus.toml" in err and "Traceback" not in err
+
+
+def test_an_interpreter_without_fastsim_is_said_not_run():
+    py, why = fs.fastsim_python({"python": "no-such-python-3.0"}, None)
+    assert py is None and "no-such-python-3.0" in why
+    assert fs.fastsim_python({"python": ""}, sys.executable) == (sys.executable, "")
+
+
+def test_samples_no_bus_can_drive_are_bridged_and_counted():
+    """A wheel-speed glitch (20 m/s for 0.2 s at a stop) and a pitch glitch (grade -1e9):
+    bridged from their neighbours, counted in the drive's notes; the rest untouched."""
+    from identification.gap import Drive
+    from simulation.cycles import Cycle
+
+    t = np.arange(0.0, 60.0, 0.1)
+    speed = np.clip(t - 10.0, 0.0, 8.0)
+    grade = np.full(t.size, 0.02)
+    speed[50:52] = 20.0
+    grade[300] = -1e9
+    drive = Drive(Cycle(t, speed.copy(), grade.copy(), speed < 0.1), t, np.zeros(t.size), {},
+                  "test", 0.0)
+    clean = fs.plausible_drive(drive, CFG, 0.0)
+    assert np.all(clean.cycle.speed_m_per_s[45:60] == 0.0)
+    assert clean.cycle.grade[300] == pytest.approx(0.02)
+    np.testing.assert_array_equal(clean.cycle.speed_m_per_s[200:], speed[200:])
+    assert any(n.startswith("2 speed samples bridged") for n in clean.notes)
+    assert any(n.startswith("1 grade samples bridged") for n in clean.notes)
