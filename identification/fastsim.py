@@ -63,9 +63,9 @@ REPORT = "fastsim.json"
 #: What FASTSim-3's conventional vehicle cannot represent (fastsim.json, vehicle.yaml).
 DROPPED = {
     "fuel_map_2d": "FASTSim's fuel converter has one efficiency per output power; busmap's "
-                   "map is fuel over engine speed and torque. The efficiency curve is the "
-                   "map on this drive's operating points, fuel-weighted: another drive, "
-                   "another shift schedule or another gear would put the engine elsewhere.",
+                   "map is fuel over engine speed and torque. The curve is the map fitted on "
+                   "this drive's operating points: another drive, shift schedule or gear "
+                   "would put the engine elsewhere at the same power.",
     "torque_converter": "no torque converter: its slip losses at launch are averaged into "
                         "the one transmission efficiency, its creep load is absent.",
     "shift_schedule": "no gears and no shift schedule: engine speed does not exist in "
@@ -73,8 +73,9 @@ DROPPED = {
     "gear_efficiencies": "one transmission efficiency instead of one per gear and the axle.",
     "auxiliaries": "a constant auxiliary power: no fan, A/C, compressor or alternator "
                    "switching; none while DFCO is on.",
-    "engine_limits": "the full-load curve becomes its peak power at every speed; no "
-                     "motoring curve (FASTSim has no engine braking); no turbo lag.",
+    "engine_limits": "the full-load curve becomes one power limit at every speed (its peak, "
+                     "or what the trace asks through the one efficiency); no motoring curve "
+                     "(FASTSim has no engine braking); no turbo lag.",
     "road_load_linear_term": "no k v rolling term: split into the constant and v² terms.",
     "ambient_correction": "no full-load correction to ambient air; constant air density.",
 }
@@ -148,27 +149,49 @@ def split_linear_term(speed_m_per_s: np.ndarray, force_per_speed_n_s_per_m: floa
     return float(a), float(b)
 
 
-def dfco_speed(sim: pl.DataFrame, cycle, v: dict, dt_s: float) -> dict:
-    """FASTSim's DFCO minimum speed from busmap's run of the drive: FASTSim cuts the fuel
-    where the trace decelerates with no tractive power asked (its road load, at the cycle's
-    own speed steps; ``conv.rs`` DfcoControls); the speed above which those samples last as
-    long as busmap's engine is in fuel cut while moving (its lockup, gears and fuel-cut
-    margin decide that, which FASTSim has not). Without a fuel cut DFCO is off."""
-    moving = sim["speed_m_per_s"].to_numpy() > STOPPED_M_PER_S
-    cut_s = float(np.sum((sim["fuel_rate_g_per_h"].to_numpy() == 0) & moving) * dt_s)
+def trace_force_n(cycle, v: dict, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(acceleration m/s², tractive force N) FASTSim asks on the cycle with the exported
+    chassis: its road load at the cycle's own speed steps (backward differences), the
+    wheels' inertia in the mass."""
     u = cycle.speed_m_per_s
     accel = np.diff(u, prepend=u[0]) / dt_s
     theta = np.arctan(np.nan_to_num(cycle.grade))
     m = v["mass_kg"]
     m_eff = m + v["num_wheels"] * v["wheel_inertia_kg_m2"] / v["wheel_radius_m"] ** 2
-    force = (m_eff * accel + m * G_M_PER_S2 * (v["rolling_coef"] * np.cos(theta) + np.sin(theta))
-             + 0.5 * FASTSIM_AIR_DENSITY_KG_PER_M3 * v["drag_coef"] * v["frontal_area_m2"] * u ** 2)
+    return accel, (m_eff * accel
+                   + m * G_M_PER_S2 * (v["rolling_coef"] * np.cos(theta) + np.sin(theta))
+                   + 0.5 * FASTSIM_AIR_DENSITY_KG_PER_M3 * v["drag_coef"]
+                   * v["frontal_area_m2"] * u ** 2)
+
+
+def dfco_speed(sim: pl.DataFrame, cycle, v: dict, dt_s: float) -> dict:
+    """FASTSim's DFCO minimum speed from busmap's run of the drive: FASTSim cuts the fuel
+    where the trace decelerates with no tractive power asked (:func:`trace_force_n`;
+    ``conv.rs`` DfcoControls); the speed above which those samples last as long as busmap's
+    engine is in fuel cut while moving (its lockup, gears and fuel-cut margin decide that,
+    which FASTSim has not). Without a fuel cut DFCO is off."""
+    moving = sim["speed_m_per_s"].to_numpy() > STOPPED_M_PER_S
+    cut_s = float(np.sum((sim["fuel_rate_g_per_h"].to_numpy() == 0) & moving) * dt_s)
+    u = cycle.speed_m_per_s
+    accel, force = trace_force_n(cycle, v, dt_s)
     candidates = np.sort(u[(accel <= 0) & (force <= 0) & (u > STOPPED_M_PER_S)])[::-1]
     doc = {"busmap_fuel_cut_s": cut_s, "coasting_s": float(candidates.size * dt_s)}
     if cut_s <= 0 or not candidates.size:
         return {**doc, "enabled": False, "speed_m_per_s": 0.0}
     k = min(int(round(cut_s / dt_s)), candidates.size)
     return {**doc, "enabled": True, "speed_m_per_s": float(candidates[max(k - 1, 0)])}
+
+
+def converter_power_w(peak_w: float, cycle, v: dict, dt_s: float, margin: float) -> float:
+    """FASTSim's ``pwr_out_max``: the full-load curve's peak, or more where the trace asks
+    FASTSim's converter for more (tractive power / the one efficiency + the auxiliaries,
+    ``margin`` above it): at its full-load points the real driveline loses less than the
+    drive's average, so the bus drove what one efficiency cannot at the engine's peak; a
+    step FASTSim misses makes it read the grade by distance for the rest of the cycle."""
+    _, force = trace_force_n(cycle, v, dt_s)
+    need = float(np.max(force * cycle.speed_m_per_s)) / v["transmission_efficiency"] \
+        + v["aux_power_w"]
+    return max(peak_w, need * (1.0 + margin))
 
 
 def transmission_efficiency(sim: pl.DataFrame) -> float:
@@ -270,11 +293,28 @@ def plausible_drive(drive, cfg: dict, smoothing_s: float):
     return replace(drive, cycle=cycle, notes=notes)
 
 
-def fit(bus, drive, sim: pl.DataFrame, aligned: pl.DataFrame, cfg: dict, aligned_path: Path
-        ) -> dict:
+def fit(bus, drive, sim: pl.DataFrame, aligned: pl.DataFrame, cfg: dict, aligned_path: Path,
+        cycle) -> dict:
     """Every FASTSim value of the bus and the drive (SI units, names with units)."""
     lhv = bus.lhv_j_per_g
-    rated = rated_power_w(bus.engine)
+    _, _, aux_w, fuelled = _simulated_points(sim, lhv)
+    road = bus.road
+    m = road.mass_kg
+    a_n, b_n = split_linear_term(drive.cycle.speed_m_per_s, m * G_M_PER_S2 * road.k_s_per_m)
+    quad = 0.5 * bus.ambient.air_density_kg_per_m3 * road.cd * road.frontal_area_m2 \
+        + m * G_M_PER_S2 * road.w_s2_per_m2 + b_n
+    v = {"transmission_efficiency": transmission_efficiency(sim),
+         "aux_power_w": float(np.mean(aux_w[fuelled])) if fuelled.any() else 0.0,
+         "mass_kg": m, "rolling_coef": road.f + a_n / (m * G_M_PER_S2),
+         "drag_coef": quad / (0.5 * FASTSIM_AIR_DENSITY_KG_PER_M3 * road.frontal_area_m2),
+         "frontal_area_m2": road.frontal_area_m2, "linear_term_split_n": [a_n, b_n],
+         "wheel_inertia_kg_m2": road.rotating_mass_factor * m * bus.wheel_radius_m ** 2
+         / cfg["num_wheels"],
+         "wheel_radius_m": bus.wheel_radius_m, "num_wheels": cfg["num_wheels"],
+         "lhv_j_per_g": lhv, "fuel_density_kg_per_m3": bus.fuel_density_kg_per_m3}
+    v["dfco"] = dfco_speed(sim, cycle, v, cfg["dt_s"])
+    peak = rated_power_w(bus.engine)
+    rated = converter_power_w(peak, cycle, v, cfg["dt_s"], cfg["power_margin_share"])
     fractions = np.asarray(cfg["power_grid_fractions"], float)
     table = table_fractions(cfg)
     p_rec, f_rec, unloaded = recorded_points(aligned, bus.engine, lhv, aligned_path)
@@ -282,30 +322,12 @@ def fit(bus, drive, sim: pl.DataFrame, aligned: pl.DataFrame, cfg: dict, aligned
                                   cfg["zero_power_efficiency_share"])
     idle = float(bus.engine.map_fuel_g_per_h(np.array([bus.engine.idle_speed_rpm]),
                                              np.array([0.0]), outside="nearest")[0]) * lhv / 3600
-    _, _, aux_w, fuelled = _simulated_points(sim, lhv)
-    road = bus.road
-    m = road.mass_kg
-    a_n, b_n = split_linear_term(drive.cycle.speed_m_per_s, m * G_M_PER_S2 * road.k_s_per_m)
-    quad = 0.5 * bus.ambient.air_density_kg_per_m3 * road.cd * road.frontal_area_m2 \
-        + m * G_M_PER_S2 * road.w_s2_per_m2 + b_n
-    return {
-        "rated_power_w": rated, "fit_power_fractions": fractions.tolist(),
-        "fuel_share_behind_fit_node": share.tolist(),
-        "power_grid_fractions": table.tolist(), "efficiency": eff.tolist(),
-        "idle_fuel_w": idle, "recorded_points": int(p_rec.size),
-        "recorded_points_without_output": unloaded,
-        "transmission_efficiency": transmission_efficiency(sim),
-        "aux_power_w": float(np.mean(aux_w[fuelled])) if fuelled.any() else 0.0,
-        "mass_kg": m, "rolling_coef": road.f + a_n / (m * G_M_PER_S2),
-        "drag_coef": quad / (0.5 * FASTSIM_AIR_DENSITY_KG_PER_M3 * road.frontal_area_m2),
-        "frontal_area_m2": road.frontal_area_m2,
-        "linear_term_split_n": [a_n, b_n],
-        "wheel_inertia_kg_m2": road.rotating_mass_factor * m * bus.wheel_radius_m ** 2
-        / cfg["num_wheels"],
-        "wheel_radius_m": bus.wheel_radius_m, "num_wheels": cfg["num_wheels"],
-        "lhv_j_per_g": lhv, "fuel_density_kg_per_m3": bus.fuel_density_kg_per_m3,
-        "ambient_temp_k": bus.ambient.temperature_k,
-    }
+    return {**v, "rated_power_w": rated, "full_load_peak_power_w": peak,
+            "fit_power_fractions": fractions.tolist(),
+            "fuel_share_behind_fit_node": share.tolist(),
+            "power_grid_fractions": table.tolist(), "efficiency": eff.tolist(),
+            "idle_fuel_w": idle, "recorded_points": int(p_rec.size),
+            "recorded_points_without_output": unloaded}
 
 
 def vehicle_document(name: str, v: dict, cfg: dict, dt_s: float) -> dict:
@@ -347,9 +369,12 @@ def vehicle_comments(v: dict, source: str) -> list[str]:
     lines = [f"FASTSim-3 conventional vehicle written by busmap fastsim from {source}.",
              "Load it with fastsim.Vehicle.from_file('vehicle.yaml'); run_fastsim.py beside it "
              "drives cycle.csv.", "",
-             f"fc: rated {v['rated_power_w'] / 1e3:.1f} kW (the .vfld's peak power); efficiency "
-             "over output power / rated power fitted on the", "  identified fuel map at the "
-             f"{v['recorded_points']} firing operating points of this drive, fuel-weighted;",
+             f"fc: rated {v['rated_power_w'] / 1e3:.1f} kW (the .vfld's peak power "
+             f"{v['full_load_peak_power_w'] / 1e3:.1f} kW, or what the trace asks through "
+             "one efficiency if more);", "  efficiency over output power / rated power: "
+             "fuel power fitted by least squares on the identified", "  fuel map at the "
+             f"{v['recorded_points']} firing operating points of this drive (the powers where it "
+             "burns its fuel weigh most);",
              f"  pwr_idle_fuel = the map at idle speed and 0 N m ({v['idle_fuel_w'] / 1e3:.2f} kW).",
              f"transmission: {v['transmission_efficiency']:.4f} = positive wheel work / positive "
              "pump work of busmap's model on this drive.",
@@ -478,53 +503,57 @@ def _pct(a: float | None, b: float) -> float | None:
 def export(out: Path, dest: Path, settings, *, python: str | None = None) -> dict:
     """Write ``dest``/vehicle.yaml, cycle.csv, run_fastsim.py and fastsim.json from the run
     folder ``out``; run FASTSim-3 on them when an interpreter has it. Returns fastsim.json."""
-    from identification.roadload_fuel import cumulative_fuel_g
-
     cfg = settings.section("fastsim")
     bus, drive, sim = load_run(out, settings, cfg)
     aligned_path = out / "aligned.parquet"
     aligned = pl.read_parquet(aligned_path)
-    v = fit(bus, drive, sim, aligned, cfg, aligned_path)
     cycle = drive.cycle.resample(cfg["dt_s"])
-    v["dfco"] = dfco_speed(sim, cycle, v, cfg["dt_s"])
+    v = fit(bus, drive, sim, aligned, cfg, aligned_path, cycle)
     dest.mkdir(parents=True, exist_ok=True)
     write_vehicle_yaml(vehicle_document(bus.name, v, cfg, cfg["dt_s"]),
                        vehicle_comments(v, f"{out.name}/bus.toml and its maps"),
                        dest / "vehicle.yaml")
     write_cycle_csv(cycle, dest / "cycle.csv")
     shutil.copyfile(RUNNER, dest / "run_fastsim.py")
-    t = aligned["time_s"].cast(pl.Float64).to_numpy()
-    p_rec, f_rec, _ = recorded_points(aligned, bus.engine, bus.lhv_j_per_g, aligned_path)
-    measured, bridged = cumulative_fuel_g(drive.time_s, drive.measured_fuel_g_per_h)
-    busmap_g = float(np.sum(sim["fuel_rate_g_per_h"].to_numpy()) * cfg["dt_s"] / 3600.0)
-    doc = {"run": str(out), "files": ["vehicle.yaml", "cycle.csv", "run_fastsim.py"],
-           "vehicle": v, "dropped": DROPPED,
-           "cycle": {"samples": len(cycle), "dt_s": cfg["dt_s"],
-                     "grade_source": drive.grade_source,
-                     "gears": "recorded (ETC2/ETC1)" if cfg["recorded_gears"]
-                     else "bus.toml's shift schedule"},
-           "reduction_costs": reduction_costs(v, sim, p_rec, f_rec, float(np.median(np.diff(t))),
-                                                cfg["dt_s"], bus.road.k_s_per_m),
-           "fuel_g": {"measured": float(measured[-1]), "busmap_simulate": busmap_g,
-                      "fastsim": None},
-           "measured_fuel_bridged_samples": bridged, "notes": list(drive.notes)}
+    doc = report(out, bus, drive, sim, aligned, v, cfg, len(cycle))
     py, why = fastsim_python(cfg, python)
     if py is None:
         doc["fastsim"] = {"ran": False, "reason": why}
     else:
-        result = run_fastsim(py, dest, cfg["timeout_s"])
-        doc["fastsim"] = {"ran": True, **result}
-        doc["fuel_g"]["fastsim"] = result["fuel_g"]
+        doc["fastsim"] = {"ran": True, **run_fastsim(py, dest, cfg["timeout_s"])}
+        doc["fuel_g"]["fastsim"] = doc["fastsim"]["fuel_g"]
+        doc["files"].append("fastsim_steps.csv")
+        doc["fastsim_minus_busmap_by_regime_g"] = difference_by_regime(
+            v, sim, pl.read_csv(dest / "fastsim_steps.csv"), cfg["dt_s"])
     f = doc["fuel_g"]
-    if f["fastsim"] is not None:
-        steps = pl.read_csv(dest / "fastsim_steps.csv")
-        doc["fastsim_minus_busmap_by_regime_g"] = difference_by_regime(v, sim, steps, cfg["dt_s"])
     doc["difference_pct"] = {
         "fastsim_vs_measured": _pct(f["fastsim"], f["measured"]),
         "fastsim_vs_busmap_simulate": _pct(f["fastsim"], f["busmap_simulate"]),
         "busmap_simulate_vs_measured": _pct(f["busmap_simulate"], f["measured"])}
     (dest / REPORT).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     return doc
+
+
+def report(out: Path, bus, drive, sim: pl.DataFrame, aligned: pl.DataFrame, v: dict, cfg: dict,
+           samples: int) -> dict:
+    """fastsim.json before FASTSim runs: the values, what was dropped and what it costs, the
+    measured fuel (LFE SPN 183) and busmap's on the same trace."""
+    from identification.roadload_fuel import cumulative_fuel_g
+
+    t = aligned["time_s"].cast(pl.Float64).to_numpy()
+    p_rec, f_rec, _ = recorded_points(aligned, bus.engine, bus.lhv_j_per_g, out / "aligned.parquet")
+    measured, bridged = cumulative_fuel_g(drive.time_s, drive.measured_fuel_g_per_h)
+    return {"run": str(out), "files": ["vehicle.yaml", "cycle.csv", "run_fastsim.py"],
+            "vehicle": v, "dropped": DROPPED,
+            "cycle": {"samples": samples, "dt_s": cfg["dt_s"], "grade_source": drive.grade_source,
+                      "gears": "recorded (ETC2/ETC1)" if cfg["recorded_gears"]
+                      else "bus.toml's shift schedule"},
+            "reduction_costs": reduction_costs(v, sim, p_rec, f_rec, float(np.median(np.diff(t))),
+                                               cfg["dt_s"], bus.road.k_s_per_m),
+            "fuel_g": {"measured": float(measured[-1]), "fastsim": None,
+                       "busmap_simulate": float(np.sum(sim["fuel_rate_g_per_h"].to_numpy())
+                                                * cfg["dt_s"] / 3600.0)},
+            "measured_fuel_bridged_samples": bridged, "notes": list(drive.notes)}
 
 
 def summary(doc: dict) -> str:
