@@ -375,7 +375,8 @@ def vehicle_comments(v: dict, source: str) -> list[str]:
              "fuel power fitted by least squares on the identified", "  fuel map at the "
              f"{v['recorded_points']} firing operating points of this drive (the powers where it "
              "burns its fuel weigh most);",
-             f"  pwr_idle_fuel = the map at idle speed and 0 N m ({v['idle_fuel_w'] / 1e3:.2f} kW).",
+             "  pwr_idle_fuel = the map at idle speed and 0 N m "
+             f"({v['idle_fuel_w'] / 1e3:.2f} kW).",
              f"transmission: {v['transmission_efficiency']:.4f} = positive wheel work / positive "
              "pump work of busmap's model on this drive.",
              f"pwr_aux_base: {v['aux_power_w']:.0f} W, busmap's auxiliaries' mean while fuelled.",
@@ -570,8 +571,9 @@ def summary(doc: dict) -> str:
                      f"({d['fastsim_vs_measured']:+.2f} % of measured, "
                      f"{d['fastsim_vs_busmap_simulate']:+.2f} % of busmap)")
     costs = doc["reduction_costs"]
-    lines.append(f"  the 1-D efficiency on the drive's points: {costs['fuel_map_2d_point_rms_pct']:.1f} "
-                 f"% RMS scatter, {costs['fuel_map_2d_busmap_run_g']:+.1f} g on busmap's run")
+    lines.append("  the 1-D efficiency on the drive's points: "
+                 f"{costs['fuel_map_2d_point_rms_pct']:.1f} % RMS scatter, "
+                 f"{costs['fuel_map_2d_busmap_run_g']:+.1f} g on busmap's run")
     parts = doc.get("fastsim_minus_busmap_by_regime_g") or {}
     if parts:
         lines.append("  FASTSim - busmap by regime: " + ", ".join(

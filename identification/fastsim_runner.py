@@ -8,10 +8,10 @@ reads. It loads ``DIR/vehicle.yaml`` (``fastsim.Vehicle.from_file``) and ``DIR/c
 air density is then a constant 1.2 kg/m³, which vehicle.yaml's drag coefficient allows
 for) but one: a step the vehicle cannot follow at full power is allowed within FASTSim's
 own trace-miss tolerances (``trace_miss_opts = "AllowChecked"``; the default ``Error``
-stops there) and counted, and prints one JSON object: the fuel energy FASTSim's fuel converter burned, J, the
-fuel mass by the fuel storage's specific energy, the distance and the duration; and writes
-``DIR/fastsim_steps.csv``, FASTSim's power flows at each step (vehicle.yaml's
-``save_interval: 1`` keeps them).
+stops there) and counted, and prints one JSON object: the fuel energy FASTSim's fuel
+converter burned, J, the fuel mass by the fuel storage's specific energy, the distance and
+the duration; and writes ``DIR/fastsim_steps.csv``, FASTSim's power flows at each step
+(vehicle.yaml's ``save_interval: 1`` keeps them).
 """
 from __future__ import annotations
 
