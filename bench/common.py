@@ -9,7 +9,8 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
-PACKAGES = ("busmap", "numpy", "polars", "pyarrow", "cantools", "python-can", "mcap", "zstandard")
+PACKAGES = ("busmap", "numpy", "polars", "pyarrow", "cantools", "python-can", "mcap", "zstandard",
+            "fastsim")
 
 
 def machine() -> dict:
