@@ -217,3 +217,36 @@ def test_samples_no_bus_can_drive_are_bridged_and_counted():
     np.testing.assert_array_equal(clean.cycle.speed_m_per_s[200:], speed[200:])
     assert any(n.startswith("2 speed samples bridged") for n in clean.notes)
     assert any(n.startswith("1 grade samples bridged") for n in clean.notes)
+
+
+def test_the_power_limit_covers_what_the_trace_asks():
+    """A 15 t bus at 1 m/s² through 0.9 at 20 m/s asks (m a + m g c_rr + ½ ρ Cd A v²) v / 0.9
+    + aux of the converter: the limit is 2 % above that when the engine's peak is less, the
+    peak otherwise."""
+    from simulation.cycles import Cycle
+
+    t = np.arange(0.0, 30.0, 0.1)
+    speed = np.minimum(t, 20.0)
+    cycle = Cycle(t, speed, np.zeros(t.size), speed < 0.1)
+    v = {"mass_kg": 15000.0, "num_wheels": 6, "wheel_inertia_kg_m2": 0.0, "wheel_radius_m": 0.5,
+         "rolling_coef": 0.008, "drag_coef": 0.7, "frontal_area_m2": 7.0,
+         "transmission_efficiency": 0.9, "aux_power_w": 4000.0}
+    force = 15000 * 1.0 + 15000 * 9.80665 * 0.008 + 0.5 * 1.2 * 0.7 * 7.0 * 20.0 ** 2
+    need = force * 20.0 / 0.9 + 4000.0
+    assert fs.converter_power_w(200e3, cycle, v, 0.1, 0.02) == pytest.approx(1.02 * need, rel=1e-3)
+    assert fs.converter_power_w(600e3, cycle, v, 0.1, 0.02) == 600e3
+
+
+@pytest.mark.long
+@pytest.mark.parametrize("bus", ["artic18", "random-101"])
+def test_other_buses_run_within_the_claim(run_cache, tmp_path, bus):
+    """make test-long: the other truth bus and a random bus, 40-minute drives, --known all,
+    the whole busmap run; FASTSim-3's fuel within the claim of the measured (make test has
+    city12's: test_fastsim_runs_the_exported_bus_within_the_claim)."""
+    which = (["--random-bus", 101] if bus.startswith("random")
+             else ["--bus", runcache.bus_file(bus)])
+    rec = runcache.synth_recipe(f"fastsim-known-all40-{bus}", "--minutes", 40, "--seed", 11,
+                                "--known", "all", *which, run="run")
+    doc = fs.export(run_cache.get(rec) / "run", tmp_path, SETTINGS, python=sys.executable)
+    assert doc["fastsim"]["trace_met"]
+    assert abs(doc["difference_pct"]["fastsim_vs_measured"]) <= CFG["max_fuel_error_pct"]
