@@ -73,6 +73,7 @@ import numpy as np
 import polars as pl
 
 from identification.driveline import col, near_change, per_gear
+from identification.smoothing import window_sums
 
 G_M_PER_S2 = 9.80665  # standard gravity (ISO 80000-3)
 KMH_PER_MS = 3.6
@@ -110,9 +111,7 @@ def centred_mean(x: np.ndarray, window: int) -> np.ndarray:
     x = np.asarray(x, float)
     if window <= 1:
         return x
-    k = np.ones(window)
-    s = np.convolve(np.nan_to_num(x), k, "same")
-    c = np.convolve(np.isfinite(x).astype(float), k, "same")
+    s, c = window_sums(x, window)
     return np.where(c > window - 0.5, s / window, np.nan)
 
 
@@ -130,7 +129,7 @@ def erode(mask: np.ndarray, window: int) -> np.ndarray:
     """True where the whole centred window of ``window`` samples is True."""
     if window <= 1:
         return np.asarray(mask, bool)
-    c = np.convolve(np.asarray(mask, float), np.ones(window), "same")
+    _, c = window_sums(np.where(np.asarray(mask, bool), 1.0, np.nan), window)
     return c > window - 0.5
 
 
