@@ -164,15 +164,25 @@ def best_alpha(measured, estimated, grid=np.round(np.arange(0.05, 1.0001, 0.05),
 
 
 def validation(measured, estimated) -> dict:
-    """R² and the regression line (slope, intercept) of estimate on measurement, n."""
+    """R² and the regression line (slope, intercept) of estimate on measurement, n; with
+    ``why`` when there is none: fewer than 3 seconds with both, or a measurement or an
+    estimate that does not vary (no line through one point: polyfit's SVD fails on it)."""
     y, f = np.asarray(measured, float), np.asarray(estimated, float)
     ok = np.isfinite(y) & np.isfinite(f)
+    none = {"n": int(ok.sum()), "r2": None, "slope": None, "intercept": None,
+            "total_ratio": None}
     if ok.sum() < 3:
-        return {"n": int(ok.sum()), "r2": None, "slope": None, "intercept": None}
+        return {**none, "why": f"{int(ok.sum())} seconds with a measured and an estimated "
+                               "fuel rate, at least 3 needed"}
+    for label, x in (("measured", y[ok]), ("estimated", f[ok])):
+        if np.ptp(x) == 0:
+            return {**none, "why": f"the {label} fuel rate is {x[0]:.4g} g/s in all "
+                                   f"{int(ok.sum())} seconds: no regression line"}
     slope, intercept = np.polyfit(y[ok], f[ok], 1)
+    total = float(y[ok].sum())
     return {"n": int(ok.sum()), "r2": float(np.corrcoef(y[ok], f[ok])[0, 1] ** 2),
             "slope": float(slope), "intercept": float(intercept),
-            "total_ratio": float(f[ok].sum() / y[ok].sum())}
+            "total_ratio": float(f[ok].sum() / total) if total else None, "why": None}
 
 
 def vehicle_power_kw(speed_m_per_s, acceleration_m_per_s2, grade, mass_kg, cfg: dict,
@@ -199,8 +209,11 @@ def air_density(df: pl.DataFrame) -> np.ndarray | float:
 
 
 def resample_1hz(t: np.ndarray, columns: dict[str, np.ndarray], period_s: float) -> dict:
-    """Means over consecutive ``period_s`` windows (the paper's second-by-second records)."""
-    k = np.floor((t - t[0]) / period_s).astype(np.int64)
+    """Means over consecutive ``period_s`` windows (the paper's second-by-second records),
+    on the table's forward clock: a series' table runs back in time where one bus's drive
+    follows another's (busmap fleet), and its windows go on."""
+    elapsed = np.concatenate([[0.0], np.cumsum(np.maximum(np.diff(t), 0.0))])
+    k = np.floor(elapsed / period_s).astype(np.int64)
     n = int(k[-1]) + 1
     out = {"time_s": t[0] + period_s * (np.arange(n) + 0.5)}
     for name, x in columns.items():
@@ -367,6 +380,9 @@ def run_stage(aligned: list[Path], out: Path, cfg: dict, assumed: dict,
                          "slope_unsmoothed": validation(y, f)["slope"],
                          "alpha_best": best, "r2_best_alpha":
                              validation(y, exponential_smoothing(f, best))["r2"]})
+            if rows[-1]["why"]:
+                not_identified.append({"what": f"{name} R² and slope ({rows[-1]['drive']})",
+                                       "why": rows[-1]["why"]})
         sec["estimates"] = estimates
     if bus_toml is None or not Path(bus_toml).is_file():
         not_identified.append({"what": "busmap bus model comparison",
@@ -429,7 +445,8 @@ def _plots(drives: list[dict], table: pl.DataFrame, cruise: dict, out: Path) -> 
         top = np.nanmax(y)
         a.plot([0, top], [0, top], "k--", lw=1)
         r = table.filter(pl.col("model") == name).row(0, named=True)
-        a.set(title=f"{name}: R² {r['r2']:.2f}, slope {r['slope']:.2f}",
+        fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # no line: validation's why
+        a.set(title=f"{name}: R² {fmt(r['r2'])}, slope {fmt(r['slope'])}",
               xlabel="measured fuel (g/s)", ylabel="estimated, smoothed (g/s)")
     fig.tight_layout()
     fig.savefig(out / "estimate_vs_measured.png", dpi=90)

@@ -51,7 +51,9 @@ EARTH_RADIUS_M = 6371008.8
 # ---------------------------------------------------------------------------- distance
 def distance_from_speed(time_s: np.ndarray, speed_m_per_s: np.ndarray) -> tuple[np.ndarray, int]:
     """Distance travelled, m, the trapezoidal integral of the speed; gaps in the speed are
-    bridged linearly in time (their count is returned). Negative speeds count as 0."""
+    bridged linearly in time (their count is returned). Negative speeds count as 0, and so
+    does a time step that is not forward: a series' aligned table runs back in time where
+    one bus's drive follows another's (busmap fleet), and the distance goes on."""
     t = np.asarray(time_s, float)
     v = np.asarray(speed_m_per_s, float)
     ok = np.isfinite(v)
@@ -60,7 +62,7 @@ def distance_from_speed(time_s: np.ndarray, speed_m_per_s: np.ndarray) -> tuple[
     filled = int((~ok).sum())
     v = np.interp(t, t[ok], v[ok]) if filled else v
     v = np.maximum(v, 0.0)
-    step = 0.5 * (v[1:] + v[:-1]) * np.diff(t)
+    step = 0.5 * (v[1:] + v[:-1]) * np.maximum(np.diff(t), 0.0)
     return np.concatenate([[0.0], np.cumsum(step)]), filled
 
 
