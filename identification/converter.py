@@ -45,6 +45,7 @@ import polars as pl
 from acquisition.errors import InputError
 from identification.driveline import (RAD_S_PER_RPM, col, missing, near_change, per_gear,
                                       read_aligned, robust_stats, stage_document, write_json)
+from identification.designs import rank_why
 from identification.smoothing import centred_mean
 
 G_M_PER_S2 = 9.80665  # standard gravity (ISO 80000-3)
@@ -264,6 +265,9 @@ def calibrate(s: dict, cfg: dict, grade: dict | None = None) -> tuple[ForceBalan
     rows = calibration_rows(s, cfg, grade)
     counts = {"locked_samples": int(np.nansum(s["lock"] == 1)), "used": int(rows["use"].sum())}
     if rows["use"].sum() < cfg["min_calibration_samples"]:
+        return None, counts
+    if why := rank_why(rows["x"], ForceBalance.NAMES, rows["z"], "the force balance"):
+        counts["singular"] = why
         return None, counts
     model = ForceBalance(cfg["min_bin_samples"]).fit(rows["x"], rows["y"], rows["gear"],
                                                      rows["z"], rows["x_scale"])
@@ -557,8 +561,10 @@ def fit_force_balance(s: dict, cfg: dict, grade: dict, ident: dict, nid: list,
 
     model, counts["calibration"] = calibrate(s, cfg, grade)
     if model is None:
-        nid.append({"what": "torque ratio μ(ν)", "why": "too few locked-converter samples "
-                    "to calibrate the force balance"})
+        used = counts["calibration"]["used"]
+        nid.append({"what": "torque ratio μ(ν)", "why": counts["calibration"].get("singular")
+                    or f"too few locked-converter samples to calibrate the force balance "
+                       f"({used} < min_calibration_samples {cfg['min_calibration_samples']})"})
         return None
     rejected = dict(zip(ForceBalance.NAMES, model.coef_.tolist()))
     notes = "".join(f"; {n}" for n in grade["notes"])
