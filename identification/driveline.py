@@ -224,6 +224,9 @@ def gear_ratios(df: pl.DataFrame, cfg: dict) -> tuple[list[dict], dict, str]:
             if st["n"] < cfg["min_gear_samples"]:
                 counts[f"gear_{int(g)}_too_few"] = st["n"]
                 continue
+            if not st["median"] > 0:  # an input shaft held at 0 (a stuck sensor) is no gear
+                counts[f"gear_{int(g)}_ratio_not_positive"] = st["n"]
+                continue
             out.append({"gear": int(g), "ratio": st["median"], "n": st["n"],
                         "spread": st["iqr"] / st["median"]})
     else:
