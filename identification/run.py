@@ -33,6 +33,11 @@ class Stage:
     argv: Callable[[Path, Path], list[str]]
     needs: tuple[str, ...]
     writes: str
+    doc: str | None = None  # the stage's JSON (docs/identification.md) when not ``writes``
+
+    @property
+    def json(self) -> str:
+        return self.doc or self.writes
 
 
 STAGES = {s.name: s for s in (
@@ -40,7 +45,7 @@ STAGES = {s.name: s for s in (
           "decoded/summary.json"),
     Stage("align", lambda rec, out: ["align", str(out / "decoded"), "-o",
                                      str(out / "aligned.parquet")],
-          ("decoded/summary.json",), "aligned.parquet"),
+          ("decoded/summary.json",), "aligned.parquet", "aligned.json"),
     Stage("points", lambda rec, out: ["points", str(out / "aligned.parquet"), "-o",
                                       str(out / "points")],
           ("aligned.parquet",), "points/points.json"),
@@ -103,9 +108,9 @@ def _available(parser) -> set[str]:
 
 def _status_of(out: Path, stage: Stage) -> str:
     """The status the stage wrote into its JSON (decode and report: ok when written)."""
-    path = out / stage.writes
-    if not path.is_file():
+    if not (out / stage.writes).is_file():
         return "missing_output"
+    path = out / stage.json
     if path.suffix != ".json" or stage.name == "decode":
         return "ok"
     try:
@@ -116,7 +121,7 @@ def _status_of(out: Path, stage: Stage) -> str:
 
 def _not_identified(out: Path, stage: Stage, why: str) -> str:
     """Write the stage's JSON as ``not_identified`` with ``why`` when it wrote none."""
-    path = out / stage.writes
+    path = out / stage.json
     if path.suffix != ".json" or path.exists() or stage.name == "decode":
         return "error"
     path.parent.mkdir(parents=True, exist_ok=True)
