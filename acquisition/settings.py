@@ -5,6 +5,7 @@ names the key and the file.
 """
 from __future__ import annotations
 
+import copy
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,21 @@ def find_config(start: Path | None = None) -> Path:
     raise BusmapError(f"no {FILENAME} in {here} or any folder above it; pass --config")
 
 
+#: pipeline.toml parsed, by (path, size, mtime): busmap run's stages each load the same file
+#: (10 ms a parse; a copy costs 1 ms), and a file edited between two loads is read again.
+_PARSED: dict[tuple, dict] = {}
+
+
+def _parsed(path: Path) -> dict:
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _PARSED:
+        with open(path, "rb") as fh:
+            _PARSED.clear()
+            _PARSED[key] = tomllib.load(fh)
+    return _PARSED[key]
+
+
 class Settings:
     """Read-only view of pipeline.toml with located errors."""
 
@@ -42,8 +58,7 @@ class Settings:
     def load(cls, path: str | Path | None = None) -> "Settings":
         path = Path(path) if path else find_config()
         try:
-            with open(path, "rb") as fh:
-                return cls(tomllib.load(fh), path)
+            return cls(copy.deepcopy(_parsed(path)), path)
         except FileNotFoundError:
             raise BusmapError(f"{path}: no such settings file") from None
         except tomllib.TOMLDecodeError as err:
