@@ -35,6 +35,7 @@ draws all of these for a random truth bus.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -209,6 +210,14 @@ def bus_config(cfg: dict, bus) -> dict:
     return merged
 
 
+@functools.lru_cache(maxsize=1)
+def _omittable_signals() -> dict[str, frozenset[str]]:
+    """The DBC signals of the :data:`OMITTABLE` messages, read once per process: every
+    bus file loaded checks its ``omit`` against them."""
+    return {m: frozenset(enc.signals) for m, enc in DatabaseEncoder(DBC_PATH).messages.items()
+            if m in OMITTABLE}
+
+
 def parse_omit(text, known_signals: dict[str, set[str]] | None = None) -> set[str]:
     """``'VW,EC1,VDS.pitch_deg'`` -> {'VW', 'EC1', 'VDS.pitch_deg'}: whole messages (of
     :data:`OMITTABLE`) or ``MESSAGE.signal`` (a DBC signal of one of them); a list is taken
@@ -219,9 +228,10 @@ def parse_omit(text, known_signals: dict[str, set[str]] | None = None) -> set[st
         return set()
     items = ({str(x).strip() for x in text} if isinstance(text, (list, tuple, set))
              else {x.strip() for x in str(text).split(",") if x.strip()})
+    if not items:  # nothing to check against the DBC (loading it is 0.13 s)
+        return items
     if known_signals is None:
-        known_signals = {m: set(enc.signals) for m, enc in DatabaseEncoder(DBC_PATH).messages.items()
-                         if m in OMITTABLE}
+        known_signals = _omittable_signals()
     bad = []
     for item in items:
         msg, _, sig = item.partition(".")
