@@ -16,12 +16,13 @@ OUT    := out
 SAMPLE := recordings/sample/recording.mcap
 DEMO   := $(OUT)/demo
 
-.PHONY: all demo test test-long bench venv tools sample clean help
+.PHONY: all demo test test-long test-nightly bench venv tools sample clean help
 
 help:
 	@echo "make demo   - run the pipeline on the sample recording"
 	@echo "make test   - run all tests (installs qemu, can-utils, node, ... when missing)"
 	@echo "make test-long - the long checks: the same claims on longer drives and more seeds"
+	@echo "make test-nightly - the property tests of degenerate input, 10x the examples, new ones each run"
 	@echo "make tools  - only check/install the system tools the tests need"
 	@echo "make bench  - run the benchmarks (results in bench/results/)"
 	@echo "make sample - regenerate the sample recording (busmap synth)"
@@ -161,6 +162,12 @@ test: $(STAMP) $(TOOLS)
 # (tests marked `long`, which `make test` leaves out).
 test-long: $(STAMP) $(TOOLS)
 	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup --durations=25 -m long --run-long
+
+# The property tests of every stage on degenerate input (tests/test_properties.py) with the
+# nightly Hypothesis profile (tests/conftest.py): ten times the examples of `make test`, new
+# ones every run (not derandomized), the figures rendered.
+test-nightly: $(STAMP)
+	HYPOTHESIS_PROFILE=nightly $(PY) -m pytest -q --durations=10 tests/test_properties.py
 
 bench: $(STAMP)
 	$(PY) bench/run.py

@@ -2,6 +2,7 @@
 cache of synthetic drives (tests/runcache.py), checked at the end for writes by tests."""
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -13,11 +14,20 @@ from acquisition.threads import limit_blas_threads  # noqa: E402
 limit_blas_threads()
 
 import pytest  # noqa: E402
+from hypothesis import settings  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "vm"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import runcache  # noqa: E402
+
+#: Hypothesis profiles (HYPOTHESIS_PROFILE): ``ci`` in `make test`, derandomized so that
+#: every run draws the same examples (CI is reproducible; a failure prints its example and
+#: the blob that replays it); ``nightly`` in `make test-nightly`, new examples every night and
+#: ten times as many per stage (tests/strategies.py STAGE_EXAMPLES).
+settings.register_profile("ci", derandomize=True, print_blob=True)
+settings.register_profile("nightly", derandomize=False, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 #: One cache per process (each pytest-xdist worker has its own; they share the folder).
 CACHE = runcache.RunCache()
@@ -59,7 +69,8 @@ SERIAL_FILES = VM_FILES | {"test_replay.py"}
 
 #: The files that take longest (`make test`'s durations report), started first so that the
 #: two workers finish together (longest-processing-time-first scheduling).
-LONGEST_FIRST = ("test_gap.py", "test_identification_e2e.py", "test_roadload.py",
+LONGEST_FIRST = ("test_gap.py", "test_properties.py", "test_identification_e2e.py",
+                 "test_roadload.py",
                  "test_converter.py", "test_torque.py", "test_fleet.py", "test_attacks.py",
                  "test_road.py",
                  "test_vcan.py", "test_hybrid.py")
