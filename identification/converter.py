@@ -560,14 +560,20 @@ def fit_force_balance(s: dict, cfg: dict, grade: dict, ident: dict, nid: list,
     from identification.converter_grade import unidentified_why
 
     model, counts["calibration"] = calibrate(s, cfg, grade)
+    notes = "".join(f"; {n}" for n in grade["notes"])
+    if grade["source"] == "none":
+        ident["grade_estimator"] = {"source": "none", "grade": grade["description"],
+                                    "notes": grade["notes"]}
     if model is None:
         used = counts["calibration"]["used"]
-        nid.append({"what": "torque ratio μ(ν)", "why": counts["calibration"].get("singular")
-                    or f"too few locked-converter samples to calibrate the force balance "
-                       f"({used} < min_calibration_samples {cfg['min_calibration_samples']})"})
+        singular = counts["calibration"].get("singular")
+        # a level road assumed (no pitch, no DEM) leaves the grade column 0: say where from
+        nid.append({"what": "torque ratio μ(ν)", "why": (
+            f"{singular}; grade: {grade['description']}{notes}" if singular else
+            f"too few locked-converter samples to calibrate the force balance "
+            f"({used} < min_calibration_samples {cfg['min_calibration_samples']})")})
         return None
     rejected = dict(zip(ForceBalance.NAMES, model.coef_.tolist()))
-    notes = "".join(f"; {n}" for n in grade["notes"])
     if grade["source"] != "none":
         est = ident["grade_estimator"] = grade_estimate(s, cfg, grade, model)
         if why := unidentified_why(est, cfg):
@@ -575,9 +581,6 @@ def fit_force_balance(s: dict, cfg: dict, grade: dict, ident: dict, nid: list,
                         f"is not identified by this drive: {why}{notes}"})
             ident["force_balance_rejected"] = rejected
             return None
-    else:
-        ident["grade_estimator"] = {"source": "none", "grade": grade["description"],
-                                    "notes": grade["notes"]}
     if bad := implausible(model, cfg["force_balance_bounds"]):
         low = cfg["force_balance_bounds"].get("(1+e)/eta", [-np.inf])[0]
         if grade["source"] == "vds_pitch" and model.coef_[0] < low:

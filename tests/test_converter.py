@@ -152,14 +152,15 @@ def test_missing_driveline_is_one_line_error(run, tmp_path):
 
 
 def test_without_pitch_on_hills_mu_is_not_identified_mp1000_is(tmp_path):
-    """No VDS pitch on a hilly route: the locked-phase force balance cannot see the grade and
-    comes out unphysical (1/η and (1+e)/η below 1). μ(ν) is then not identified (and says
+    """No VDS pitch on a hilly route: the locked-phase force balance cannot see the grade (its
+    grade column is 0, so the design's rank is 3 of 4). μ(ν) is then not identified (and says
     why) instead of written from a wrong turbine torque; MP1000 needs no turbine torque and
     stays within 5 % of the truth (test_maps: the .vtcc then takes the assumed μ)."""
     doc = chain(tmp_path, "--minutes", 20, "--seed", 3, "--known", "all", "--omit", "VDS.pitch_deg")
     assert doc["status"] == "partial" and doc["identified"]["torque_ratio"] is None
     why = doc["not_identified"][0]["why"]
-    assert "not physical" in why and "no VDS pitch" in why, why
+    # without a grade the force balance's grade column is 0: refused by its rank, not fitted
+    assert "rank 3 of 4" in why and "1/eta" in why and "no VDS pitch" in why, why
     truth = read_vtcc(tmp_path / "truth.vtcc")
     nu, mp = np.array(doc["identified"]["speed_ratio"]), np.array(doc["identified"]["mp1000_nm"])
     assert np.max(np.abs(mp / np.interp(nu, truth.speed_ratio, truth.mp1000_nm) - 1)) <= 0.05
