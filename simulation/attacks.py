@@ -150,9 +150,8 @@ def hijack(frames, s, cfg, enc, start, stop, rng) -> dict:
     claim = np.frombuffer(int(s["impostor_name"]).to_bytes(8, "little"), np.uint8)
     frames.add(frames.quantise(np.array([start])), PGN_ADDRESS_CLAIMED, sa, claim[None, :])
     if s["genuine_reclaims"]:
-        from simulation.synth import NAME_FUNCTIONS, ecu_name, vehicle_serial
-        name = ecu_name(sa, NAME_FUNCTIONS["engine_sa"], vehicle_serial(cfg.get("vehicle", "")))
-        own = np.frombuffer(int(name).to_bytes(8, "little"), np.uint8)
+        from simulation.synth import bus_ecu_name
+        own = np.frombuffer(int(bus_ecu_name(cfg, "engine_sa")).to_bytes(8, "little"), np.uint8)
         frames.add(frames.quantise(np.array([start + s["reclaim_delay_s"]])),
                    PGN_ADDRESS_CLAIMED, sa, own[None, :])
     t = _times(frames, start + s["reclaim_delay_s"], stop, 1.0 / s["period_s"], rng)

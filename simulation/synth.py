@@ -814,6 +814,12 @@ def vehicle_serial(vehicle: str) -> int:
     return zlib.crc32(str(vehicle).encode()) % 8192
 
 
+def bus_ecu_name(cfg: dict, key: str) -> int:
+    """The NAME the ECU at ``cfg[key]`` (``engine_sa``, ...) of this bus claims: its
+    function, its address and the vehicle's serial (:func:`ecu_name`)."""
+    return ecu_name(cfg[key], NAME_FUNCTIONS[key], vehicle_serial(cfg.get("vehicle", "")))
+
+
 def _add_address_claims(frames: _Frames, cfg: dict) -> None:
     """Address Claimed (J1939-81 §4.5.2) of every ECU in the first 250 ms."""
     seen: set[int] = set()
@@ -822,7 +828,7 @@ def _add_address_claims(frames: _Frames, cfg: dict) -> None:
         if sa in seen:  # one claim per address
             continue
         seen.add(sa)
-        name = ecu_name(sa, NAME_FUNCTIONS[key], vehicle_serial(cfg.get("vehicle", "")))
+        name = bus_ecu_name(cfg, key)
         frames.add(frames.quantise(np.array([0.01 + 0.03 * i])), PGN_ADDRESS_CLAIMED, sa,
                    np.frombuffer(int(name).to_bytes(8, "little"), np.uint8)[None, :])
 

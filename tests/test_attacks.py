@@ -128,8 +128,7 @@ def test_decode_counts_each_class_as_injected(decoded, cls):
 
 def engine_name() -> int:
     """The synthetic engine's own NAME (its serial from the vehicle id, simulation/synth.py)."""
-    vehicle = synth.synth_config(SETTINGS)["vehicle"]
-    return synth.ecu_name(0, synth.NAME_FUNCTIONS["engine_sa"], synth.vehicle_serial(vehicle))
+    return synth.bus_ecu_name(synth.synth_config(SETTINGS), "engine_sa")
 
 
 def test_the_hijack_names_both_names_and_the_winner(decoded):
